@@ -1,0 +1,122 @@
+"""``nhcodegen build``: validate, generate, render, write the manifest, run CMake.
+
+The whole build happens in a temporary directory beside the output; only a complete,
+compiled tree is renamed into place, so a failed build leaves no half directory (and
+keeps the previous good one). An unchanged input hash skips the work.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from . import codegen
+from .errors import NhError
+from .network import MLP, load_network
+from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .problem import load_problem
+
+ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
+
+
+def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
+    problem = load_problem(settings.problem)
+    if settings.controller == "imitation":
+        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
+    kind = NETWORK_KIND.get(settings.controller)
+    network = None
+    if kind is not None:
+        from .models import default_model
+
+        path = settings.model or default_model(problem, kind, settings.horizon, settings.tail)
+        network = load_network(path, kind=kind)
+    return OCP(problem, OCPSpec(settings.controller, settings.horizon, settings.tail), network), network
+
+
+def _check_tools() -> None:
+    if shutil.which("cmake") is None:
+        raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
+    if not Path("/usr/include/coin/IpStdCInterface.h").is_file():
+        raise NhError("IPOPT headers not found (/usr/include/coin/IpStdCInterface.h): apt-get install coinor-libipopt-dev")
+
+
+def _run(cmd: list[str], cwd: Path, log: Path) -> None:
+    with open(log, "a") as fh:
+        fh.write("$ " + " ".join(cmd) + "\n")
+        fh.flush()
+        proc = subprocess.run(cmd, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        tail = log.read_text().strip().splitlines()[-12:]
+        errors = [line for line in tail if "error" in line.lower()] or tail[-3:]
+        raise NhError(f"C build failed ({' '.join(cmd[:2])}): {errors[0].strip() if errors else 'see log'}")
+
+
+def cmake_build(src: Path, build_dir: Path, log: Path, extra: list[str] | None = None) -> None:
+    jobs = str(os.cpu_count() or 1)
+    _run(["cmake", "-S", str(src), "-B", str(build_dir), "-DCMAKE_BUILD_TYPE=Release", *(extra or [])], src, log)
+    _run(["cmake", "--build", str(build_dir), "--parallel", jobs], src, log)
+
+
+def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSettings, out: Path,
+                     digest: str) -> dict[str, Any]:
+    exported = codegen.export_functions(ocp, out)
+    files = codegen.render(codegen.render_context(ocp, exported, digest), out)
+    files += ["nhmpc_functions.c", "nhmpc_functions.h"]
+    return codegen.manifest(ocp, settings, network, digest, out, files)
+
+
+def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool = False) -> dict[str, Any]:
+    """Build a controller into ``out_dir``; returns a summary (``skipped`` when up to date)."""
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    ocp, network = resolve(settings)
+    digest = codegen.input_hash(ocp, settings, network)
+    manifest_path = out_dir / "manifest.json"
+    if not force and manifest_path.is_file() and all((out_dir / a).is_file() for a in ARTIFACTS):
+        try:
+            old = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError:
+            old = {}
+        if old.get("input_hash") == digest:
+            return {"output": str(out_dir), "skipped": True, "input_hash": digest, "seconds": time.perf_counter() - t0}
+    _check_tools()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NhError(f"-o {out_dir}: exists and is not a directory")
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    except OSError as exc:
+        raise NhError(f"-o {out_dir}: cannot create the output directory ({exc.strerror}); choose a writable location") from None
+    try:
+        man = generate_sources(ocp, network, settings, tmp, digest)
+        t_gen = time.perf_counter() - t0
+        log = tmp / "build.log"
+        build_dir = Path(tempfile.mkdtemp(prefix="nhmpc-cmake-"))
+        try:
+            cmake_build(tmp, build_dir, log)
+            for artifact in ARTIFACTS:
+                shutil.copy2(build_dir / artifact, tmp / artifact)
+        finally:
+            shutil.rmtree(build_dir, ignore_errors=True)
+        man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
+        (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
+        os.chmod(tmp, 0o755)
+        # swap in the finished tree: the old one is removed only once the new one is in place
+        backup = None
+        if out_dir.exists():
+            backup = out_dir.with_name(f".{out_dir.name}.old.{os.getpid()}")
+            os.replace(out_dir, backup)
+        os.replace(tmp, out_dir)
+        if backup is not None:
+            shutil.rmtree(backup, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"output": str(out_dir), "skipped": False, "input_hash": digest, "seconds": time.perf_counter() - t0,
+            "generate_seconds": t_gen, "artifacts": man["artifacts"]}

@@ -1,0 +1,274 @@
+"""Command-line interface: ``nhcodegen <command>``; every command has ``--help``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .errors import NhError
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
+
+
+def command(name: str):
+    def register(fn):
+        COMMANDS[name] = fn
+        return fn
+    return register
+
+
+def _fmt_command(argv: list[str]) -> str:
+    return "nhcodegen " + " ".join(shlex.quote(a) for a in argv)
+
+
+def _add_problem(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--problem", default="pendulum", help="built-in problem name or a Python model file defining problem()")
+
+
+def _add_controller(p: argparse.ArgumentParser, *, default: str, choices) -> None:
+    p.add_argument("--controller", default=default, choices=choices, help="controller variant")
+    p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's N for baseline, M otherwise)")
+    p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
+    p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    parser = argparse.ArgumentParser(prog="nhcodegen", description="Neural Horizon MPC: define in Python, generate C.", formatter_class=fmt)
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"nhcodegen {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    from .ocp import CONTROLLERS
+
+    p = sub.add_parser("simulate", help="run a closed loop and report cost, feasibility and timing", formatter_class=fmt)
+    _add_problem(p)
+    _add_controller(p, default="baseline", choices=CONTROLLERS)
+    p.add_argument("--backend", default="python", choices=("python", "c"), help="pure-Python CasADi+IPOPT, or the compiled C controller")
+    p.add_argument("--build", default=None, help="build directory of the C controller (with --backend c)")
+    p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's, 250 for the pendulum)")
+    p.add_argument("--warm-start", default="primal", choices=("primal", "primal-dual"), help="warm start of each solve")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="write a PNG of states, input and solve time")
+
+    p = sub.add_parser("datagen", help="generate training data with the constraint-tightened OCP Phi_gamma", formatter_class=fmt)
+    _add_problem(p)
+    p.add_argument("--horizon", type=int, default=8, help="M: stages of the real model in the neural horizon controller")
+    p.add_argument("--tail", type=int, default=22, help="N - M: stages the network predicts (tightened by gamma)")
+    p.add_argument("--gamma", type=float, default=0.25, help="tightening of the tail stages (infinity-norm ball)")
+    p.add_argument("--samples", type=int, default=25000, help="training samples")
+    p.add_argument("--val", type=int, default=5000, help="validation samples")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same file)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("-o", "--output", required=True, help="output .npz file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    p = sub.add_parser("build", help="generate the C controller and build libnhmpc.a with CMake", formatter_class=fmt)
+    _add_problem(p)
+    p.add_argument("--controller", default="nh", choices=("nh", "nh-nobounds", "cost", "baseline", "short"), help="controller variant")
+    p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's M; N for baseline)")
+    p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
+    p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
+    p.add_argument("-o", "--output", default="build/nhmpc", help="output directory")
+    p.add_argument("--force", action="store_true", help="rebuild even if the input hash is unchanged")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
+    p.add_argument("--data", required=True, help="data set written by nhcodegen datagen")
+    p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
+    p.add_argument("--seeds", type=int, default=10, help="training runs with different seeds")
+    p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then J)")
+    p.add_argument("--epochs", type=int, default=2500, help="training epochs")
+    p.add_argument("--hidden", default="32,32,32", help="hidden layer widths, comma separated (tanh)")
+    p.add_argument("--batch-size", type=int, default=512, help="mini-batch size")
+    p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (cosine decay to 1e-5)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("-o", "--output", default="models", help="output directory")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    args.argv = argv
+    try:
+        return COMMANDS[args.command](args)
+    except NhError as exc:
+        print(f"nhcodegen {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"nhcodegen {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+# ---------------------------------------------------------------------------- commands
+def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int]:
+    """Fill in the horizon and tail defaults from the problem."""
+    ctrl = args.controller
+    net_based = ctrl in ("nh", "nh-nobounds", "cost")
+    if args.horizon is None:
+        horizon = problem.horizon if ctrl == "baseline" else problem.short_horizon
+    else:
+        horizon = args.horizon
+    if args.tail is None:
+        tail = problem.horizon - horizon if net_based else 0
+    else:
+        tail = args.tail
+    if horizon < 1:
+        raise NhError(f"--horizon {horizon}: must be a positive integer")
+    if tail < 0:
+        raise NhError(f"--tail {tail}: must be non-negative")
+    return ctrl, horizon, tail
+
+
+def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal"):
+    from .controllers import ImitationController, PythonMPC
+    from .network import load_network
+    from .ocp import NETWORK_KIND, OCP, OCPSpec
+
+    kind = NETWORK_KIND.get(ctrl)
+    network = None
+    if kind is not None:
+        from .models import default_model
+
+        path = model or default_model(problem, kind, horizon, tail)
+        network = load_network(path, kind=kind)
+    if ctrl == "imitation":
+        return ImitationController(problem, network), network
+    ocp = OCP(problem, OCPSpec(ctrl, horizon, tail), network)
+    return PythonMPC(ocp, warm_start=warm_start), network
+
+
+@command("simulate")
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .problem import load_problem
+    from .simulate import run_closed_loop
+
+    problem = load_problem(args.problem)
+    steps = problem.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise NhError(f"--steps {steps}: must be a positive integer")
+    if args.backend == "c":
+        from .bind import load_controller
+
+        if args.build is None:
+            raise NhError("--backend c needs --build DIR (a directory made by nhcodegen build)")
+        controller = load_controller(args.build)
+        ctrl, horizon, tail = controller.name, controller.horizon, controller.tail
+    else:
+        ctrl, horizon, tail = resolve_controller(args, problem)
+        controller, _ = make_python_controller(problem, ctrl, horizon, tail, args.model, args.warm_start)
+    result = run_closed_loop(problem, controller, steps=steps, progress=not args.json and sys.stderr.isatty())
+    summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)
+    if args.plot:
+        from .plots import plot_closed_loops
+
+        plot_closed_loops([result], args.plot, title=f"{problem.name}: {ctrl} ({args.backend})")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    status = "feasible" if s["feasible"] else f"INFEASIBLE at step {s['first_failure_step']} (t = {s['first_failure_time']:.2f} s)"
+    ms = s["solve_ms"]
+    lines = [
+        f"{s['problem']}: controller {s['controller']} (horizon {s['horizon']}, tail {s['tail']}), backend {s['backend']}",
+        f"  steps          {s['steps_taken']} / {s['steps']}  {status}",
+        f"  cost J         {s['cost']:.4f}",
+        f"  solve time ms  median {ms['median']:.3f}  p95 {ms['p95']:.3f}  max {ms['max']:.3f}  mean {ms['mean']:.3f}",
+        f"  iterations     total {s['iterations']['total']}  max {s['iterations']['max']}",
+        f"  bound viol.    input {s['max_input_violation']:.3g}  state {s['max_state_violation']:.3g}",
+        f"  final state    [{', '.join(f'{v:.4f}' for v in s['final_state'])}]",
+    ]
+    return "\n".join(lines)
+
+
+@command("datagen")
+def cmd_datagen(args: argparse.Namespace) -> int:
+    from .dataset import DataSpec, generate
+
+    spec = DataSpec(args.problem, args.horizon, args.tail, args.gamma, args.samples, args.val, args.seed)
+    if args.workers is not None and args.workers < 1:
+        raise NhError(f"--workers {args.workers}: must be at least 1")
+    out = Path(args.output)
+    result = generate(spec, out, workers=args.workers, progress=sys.stderr.isatty() or not args.json,
+                      command=_fmt_command(args.argv))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {out}: {spec.samples} training + {spec.val} validation samples in {result['seconds']:.1f} s "
+              f"({result['failures']} failed solves redrawn, {result['chains']} chains)")
+        print(f"verified: every tail state lies in the box tightened by gamma = {spec.gamma} "
+              f"(worst excess {result['max_tail_excess_over_tightened_box']:.2e}, tolerance 1e-6)")
+        print(f"content hash {result['content_hash']}")
+    return 0
+
+
+@command("build")
+def cmd_build(args: argparse.Namespace) -> int:
+    from .build import build
+    from .codegen import BuildSettings
+    from .problem import load_problem
+
+    ctrl, horizon, tail = resolve_controller(args, load_problem(args.problem))
+    settings = BuildSettings(ctrl, horizon, tail, args.problem, args.model)
+    result = build(settings, args.output, force=args.force)
+    if args.json:
+        print(json.dumps(result))
+    elif result["skipped"]:
+        print(f"{args.output}: up to date (input hash {result['input_hash'][:12]}), nothing to do")
+    else:
+        sizes = ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in result["artifacts"].items())
+        print(f"built {ctrl} controller (horizon {horizon}, tail {tail}) in {args.output} in {result['seconds']:.1f} s: {sizes}")
+    return 0
+
+
+@command("train")
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import TrainSpec, train
+
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
+    spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
+    report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
+                   progress=not args.json, command=_fmt_command(args.argv))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    a1 = args.kind == "state"
+    print(f"trained {args.seeds} {args.kind} networks in {report['seconds']:.1f} s ({report['workers']} workers)")
+    head = f"{'seed':>4} {'kept':>4} {'R2 val':>8} {'R2 train':>8}" + (f" {'max|e|inf':>9}" if a1 else "") + f" {'closed loop':>24}"
+    print(head)
+    for r in report["seeds"]:
+        cl = r["closed_loop"]
+        loop = f"J={cl['cost']:.2f}" + ("" if cl["feasible"] else f" fails@{cl['first_failure_step']}")
+        line = f"{r['seed']:>4} {'yes' if r['kept'] else '':>4} {r['r2_val']:>8.4f} {r['r2_train']:>8.4f}"
+        if a1:
+            line += f" {r['assumption1_max_inf_error']:>9.3f}"
+        print(line + f" {loop:>24}")
+    if a1:
+        g = report["seeds"][0]["assumption1_gamma"]
+        print(f"Assumption 1 (max infinity-norm error < gamma = {g}) on the validation split: "
+              + ", ".join(f"seed {r['seed']}: {'holds' if r['assumption1_holds_on_val'] else 'violated'}" for r in report["seeds"] if r["kept"]))
+    print(f"best: {report['best']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,238 @@
+"""C code generation: CasADi writes the functions, Jinja the solve loop around them.
+
+Stages, each callable alone: :func:`controller_inputs` (validate and resolve),
+:func:`input_hash`, :func:`export_functions` (CasADi C of every function the solve
+needs), :func:`render` (templates with numbers from emitters), :func:`write_manifest`.
+:mod:`nhcodegen.build` runs them in order and then CMake.
+
+The NLP functions are taken from the very ``casadi.nlpsol`` object the pure-Python
+backend solves with (``get_function``), so both backends evaluate the same functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import re
+import shutil
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import jinja2
+import numpy as np
+
+from . import __version__
+from .network import MLP
+from .ocp import OCP, X0_BOUND_TOL
+
+C_FLAGS = ("-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
+NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
+# template -> output file; the table is the whole rendering step
+TEMPLATE_MAP = {
+    "nhmpc.h.j2": "nhmpc.h",
+    "nhmpc.c.j2": "nhmpc.c",
+    "nhmpc_cdef.h.j2": "nhmpc_cdef.h",
+    "CMakeLists.txt.j2": "CMakeLists.txt",
+    "main_nhmpc.c.j2": "main_nhmpc.c",
+}
+RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c")
+
+
+def templates_dir() -> Path:
+    return Path(str(resources.files("nhcodegen.templates")))
+
+
+def runtime_dir() -> Path:
+    return Path(str(resources.files("nhcodegen.c_runtime")))
+
+
+# ---- emitters: numbers become C literals here and nowhere else -----------------
+def c_double(v: float) -> str:
+    v = float(v)
+    if np.isnan(v):
+        raise ValueError("NaN cannot be emitted as a bound")
+    if np.isinf(v):
+        return f"{'-' if v < 0 else ''}{C_INFINITY:.0e}"
+    text = repr(v)
+    return text if any(c in text for c in ".en") else text + ".0"
+
+
+def c_array(values, fmt=c_double, per_line: int = 8) -> str:
+    items = [fmt(v) for v in np.asarray(values).reshape(-1)]
+    if not items:
+        return "{ 0 }"
+    lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    return "{\n    " + ",\n    ".join(lines) + "\n}"
+
+
+def c_int_array(values) -> str:
+    return c_array(values, fmt=lambda v: str(int(v)), per_line=16)
+
+
+# ---- stage: export the CasADi functions ---------------------------------------------
+def _named(fn: ca.Function, name: str) -> ca.Function:
+    """Give a function its C name without changing what it computes (a thin MX call)."""
+    args = [ca.MX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out())
+
+
+def generated_functions(ocp: OCP) -> dict[str, ca.Function]:
+    solver = ocp.nlpsol(expand=False)
+    fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+    step = ocp.problem.step_function()
+    fns["nhmpc_step"] = _named(step, "nhmpc_step")
+    if ocp.tail_function is not None:
+        fns["nhmpc_tail_states"] = _named(ocp.tail_function, "nhmpc_tail_states")
+    return fns
+
+
+_FUNCTION_DEFINITION = re.compile(r"^(?!\s)(?!#)[A-Za-z_][\w \*]*\b\w+\(([^()]*)\)\s*\{\s*$")
+
+
+def silence_unused_parameters(text: str) -> str:
+    """CasADi's C passes (arg, res, iw, w, mem) to every function whether it uses them or
+    not; under -Wextra -Werror that fails. Cast every parameter to void at the top of
+    each function definition (a no-op for the compiler, so the code is unchanged)."""
+    out = []
+    for line in text.splitlines(keepends=True):
+        out.append(line)
+        m = _FUNCTION_DEFINITION.match(line)
+        if m and m.group(1).strip() not in ("", "void"):
+            names = [re.findall(r"\w+", param)[-1] for param in m.group(1).split(",")]
+            out.append("  " + " ".join(f"(void){n};" for n in names) + "\n")
+    return "".join(out)
+
+
+def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
+    fns = generated_functions(ocp)
+    cg = ca.CodeGenerator("nhmpc_functions", {"with_header": True, "casadi_int": "int", "verbose": False})
+    for fn in fns.values():
+        cg.add(fn)
+    cg.generate(str(out_dir) + "/")
+    source = out_dir / "nhmpc_functions.c"
+    source.write_text(silence_unused_parameters(source.read_text()))
+    jac = fns["nhmpc_nlp_jac_g"].sparsity_out(1)
+    hess = fns["nhmpc_nlp_hess_l"].sparsity_out(0)
+    if not hess.is_triu():
+        raise RuntimeError("CasADi returned a Hessian that is not upper triangular")
+    step = fns["nhmpc_step"]
+    return {
+        "sz_arg": max(f.sz_arg() for f in fns.values()),
+        "sz_res": max(f.sz_res() for f in fns.values()),
+        "sz_iw": max(f.sz_iw() for f in fns.values()),
+        "sz_w": max(f.sz_w() for f in fns.values()),
+        "step_sz_arg": step.sz_arg(), "step_sz_res": step.sz_res(), "step_sz_iw": step.sz_iw(), "step_sz_w": step.sz_w(),
+        "nnz_jac": jac.nnz(), "jac_row": jac.row(), "jac_col": jac.get_col(),
+        # CasADi gives the upper triangle; IPOPT wants the lower: swap row and column
+        "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row(),
+        "functions": sorted(fns),
+    }
+
+
+# ---- stage: render the templates --------------------------------------------------
+def _environment() -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), undefined=jinja2.StrictUndefined,
+                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True, autoescape=False)
+
+
+def ipopt_option_rows(options: dict[str, Any]) -> list[tuple[str, str, str]]:
+    rows = [("print_level", "int", "0"), ("sb", "str", '"yes"')]
+    for name, value in sorted(options.items()):
+        if isinstance(value, bool) or isinstance(value, str):
+            rows.append((name, "str", json.dumps(value if isinstance(value, str) else ("yes" if value else "no"))))
+        elif isinstance(value, (int, np.integer)):
+            rows.append((name, "int", str(int(value))))
+        else:
+            rows.append((name, "num", c_double(value)))
+    return rows
+
+
+def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[str, Any]:
+    p = ocp.problem
+    n_states = ocp.M + 1 + (ocp.spec.tail if ocp.tail_function is not None else 0)
+    return {
+        "version": __version__, "input_hash": input_hash, "controller": ocp.spec.controller,
+        "problem_name": p.name, "state_names": p.state_names, "input_names": p.input_names,
+        "nx": p.nx, "nu": p.nu, "horizon": ocp.M, "tail": ocp.spec.tail if ocp.tail_function is not None else 0,
+        "n_states": n_states, "n_w": ocp.n_w, "n_g": ocp.n_g, "ts": c_double(p.ts), "steps": p.steps,
+        "lbw": c_array(ocp.lbw), "ubw": c_array(ocp.ubw), "lbg": c_array(ocp.lbg), "ubg": c_array(ocp.ubg),
+        "u_lb": c_array(p.u_lb), "u_ub": c_array(p.u_ub), "x_lb": c_array(p.x_lb), "x_ub": c_array(p.x_ub),
+        "x_init": c_array(p.x_init), "Q": c_array(p.Q), "R": c_array(p.R),
+        "nnz_jac": exported["nnz_jac"], "jac_row": c_int_array(exported["jac_row"]), "jac_col": c_int_array(exported["jac_col"]),
+        "nnz_hess": exported["nnz_hess"], "hess_row": c_int_array(exported["hess_row"]), "hess_col": c_int_array(exported["hess_col"]),
+        "sz_arg": exported["sz_arg"], "sz_res": exported["sz_res"], "sz_iw": exported["sz_iw"], "sz_w": exported["sz_w"],
+        **{k: exported[k] for k in ("step_sz_arg", "step_sz_res", "step_sz_iw", "step_sz_w")},
+        "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
+        "x0_bound_tol": c_double(X0_BOUND_TOL),
+    }
+
+
+def render(context: dict[str, Any], out_dir: Path) -> list[str]:
+    env = _environment()
+    written = []
+    for template, output in TEMPLATE_MAP.items():
+        text = env.get_template(template).render(**context)
+        for marker in ("{{", "{%", "}}", "%}"):
+            if marker in text:
+                raise RuntimeError(f"template {template}: '{marker}' survived rendering")
+        (out_dir / output).write_text(text)
+        written.append(output)
+    for name in RUNTIME_FILES:
+        shutil.copyfile(runtime_dir() / name, out_dir / name)
+        written.append(name)
+    return written
+
+
+# ---- stage: hash and manifest -----------------------------------------------------------
+def _tree_digest(paths: list[Path]) -> str:
+    h = hashlib.sha256()
+    for path in sorted(paths):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+@dataclasses.dataclass
+class BuildSettings:
+    controller: str
+    horizon: int
+    tail: int
+    problem: str
+    model: str | None
+    target: str = "native"
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
+    blob = {
+        "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
+        "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
+        "ipopt_options": ocp.ipopt_options, "target": settings.target, "c_flags": C_FLAGS,
+        "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
+        "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
+    }
+    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str, out_dir: Path,
+             files: list[str]) -> dict[str, Any]:
+    p = ocp.problem
+    return {
+        "generator": "nhcodegen", "generator_version": __version__, "casadi_version": ca.__version__,
+        "input_hash": digest, "settings": settings.as_dict(),
+        "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
+        "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
+                "ipopt_options": ocp.ipopt_options},
+        "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
+                                                 "hidden": [w.shape[0] for w in network.weights[:-1]],
+                                                 "train_command": network.metadata.get("train_command"),
+                                                 "data_hash": network.metadata.get("data_hash")},
+        "c_flags": list(C_FLAGS),
+        "files": {f: hashlib.sha256((out_dir / f).read_bytes()).hexdigest() for f in sorted(files)},
+    }

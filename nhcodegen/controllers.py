@@ -1,0 +1,145 @@
+"""Controllers behind one interface: ``controller(x) -> (u, SolveInfo)``.
+
+The closed-loop harness, verification and benchmarks take any of them: the pure-Python
+MPC (CasADi + IPOPT), the imitation network, and the compiled C controller
+(:mod:`nhcodegen.bind`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Protocol
+
+import numpy as np
+
+from .network import MLP
+from .ocp import OCP, x0_outside_box
+
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclasses.dataclass
+class SolveInfo:
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float  # seconds, wall clock of the solve alone
+    objective: float = float("nan")
+
+
+class Controller(Protocol):
+    name: str
+    backend: str
+
+    def reset(self) -> None: ...
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]: ...
+
+
+def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
+    """The input applied when a solve fails or x is invalid (the C controller's policy):
+    the next stage of the last successful plan (one further per consecutive failure),
+    zero once that plan is used up, clipped to the input box."""
+    k = 1 + failures
+    u = plan[k] if plan is not None and k < len(plan) else np.zeros(problem.nu)
+    return np.clip(np.nan_to_num(u, nan=0.0), problem.u_lb, problem.u_ub)
+
+
+class PythonMPC:
+    """Pure-Python MPC: ``casadi.nlpsol('ipopt')`` with a shifted warm start."""
+
+    backend = "python"
+
+    def __init__(self, ocp: OCP, *, warm_start: str = "primal", expand: bool = True):
+        if warm_start not in ("primal", "primal-dual"):
+            raise ValueError(f"warm_start must be 'primal' or 'primal-dual', got {warm_start!r}")
+        self.ocp, self.problem = ocp, ocp.problem
+        self.name = ocp.spec.controller
+        self.warm_start = warm_start
+        extra = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                 "mu_init": 1e-3} if warm_start == "primal-dual" else None
+        self.solver = ocp.nlpsol(expand=expand, extra=extra)
+        self.reset()
+
+    def reset(self) -> None:
+        self.lam_x: np.ndarray | None = None
+        self.lam_g: np.ndarray | None = None
+        self.w_opt: np.ndarray | None = None
+        self.failures = 0  # consecutive failed solves since the last success
+
+    def solve(self, x: np.ndarray, w_guess: np.ndarray | None = None):
+        """One solve from state x; returns the raw solution dict and SolveInfo (no state change)."""
+        ocp = self.ocp
+        w0 = ocp.initial_guess(x) if w_guess is None else w_guess
+        args = dict(x0=w0, p=x, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
+        if self.warm_start == "primal-dual" and self.lam_x is not None:
+            args.update(lam_x0=self.lam_x, lam_g0=self.lam_g)
+        t0 = time.perf_counter()
+        sol = self.solver(**args)
+        elapsed = time.perf_counter() - t0
+        stats = self.solver.stats()
+        status = stats.get("return_status", "unknown")
+        info = SolveInfo(success=status in SUCCESS_STATUSES, status=status,
+                         iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
+                         objective=float(sol["f"]))
+        return sol, info
+
+    def warm_start_guess(self, x: np.ndarray) -> np.ndarray | None:
+        """Shifted last successful solution with x_0 replaced by x (None: cold start)."""
+        if self.w_opt is None:
+            return None
+        guess = self.ocp.shift(self.w_opt)
+        guess[self.ocp.x_index[0]] = x
+        return guess
+
+    def _fail(self, info: SolveInfo) -> tuple[np.ndarray, SolveInfo]:
+        plan = None if self.w_opt is None else self.ocp.inputs(self.w_opt)
+        u = safe_input(self.problem, plan, self.failures)
+        if self.w_opt is not None:
+            self.failures += 1
+        return u, info
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (self.problem.nx,) or not np.isfinite(x).all():
+            return self._fail(SolveInfo(False, "Invalid_X0", 0, 0.0))
+        if x0_outside_box(self.problem, x):
+            return self._fail(SolveInfo(False, "X0_Out_Of_Bounds", 0, 0.0))
+        sol, info = self.solve(x, self.warm_start_guess(x))
+        w = np.asarray(sol["x"]).reshape(-1)
+        if not info.success or not np.isfinite(w).all():
+            return self._fail(info)
+        self.w_opt, self.failures = w, 0
+        self.lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        self.lam_g = np.asarray(sol["lam_g"]).reshape(-1)
+        u0 = self.ocp.inputs(self.w_opt)[0]
+        return np.clip(u0, self.problem.u_lb, self.problem.u_ub), info
+
+    def predicted_states(self) -> np.ndarray | None:
+        return None if self.w_opt is None else self.ocp.states(self.w_opt)
+
+
+class ImitationController:
+    """u = f_imit(x): no optimisation and, as in the paper, no clipping to the input box."""
+
+    backend = "python"
+    name = "imitation"
+
+    def __init__(self, problem, network: MLP):
+        if network.kind != "imitation" or network.n_in != problem.nx or network.n_out != problem.nu:
+            from .errors import NhError
+
+            raise NhError(f"network: the imitation controller needs an imitation network {problem.nx} -> {problem.nu}, "
+                          f"got a {network.kind} network {network.n_in} -> {network.n_out}")
+        self.problem, self.network = problem, network
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
+        t0 = time.perf_counter()
+        u = self.network(np.asarray(x, dtype=float))
+        elapsed = time.perf_counter() - t0
+        ok = bool(np.isfinite(u).all())
+        return u, SolveInfo(ok, "Evaluated" if ok else "Invalid_Output", 0, elapsed)

@@ -1,0 +1,230 @@
+"""Training data: open-loop optima of the constraint-tightened OCP Phi_gamma.
+
+Sampling (ARCHITECTURE.md §3): with probability ``fresh_prob`` a state is drawn
+uniformly from the problem's sampling box; otherwise the chain continues from the
+previous solution's x_1, warm-started by shifting it. A failed solve is not stored and
+is followed by a fresh draw. The work is split into independent chains, each with its
+own child of one ``numpy.random.SeedSequence``: the chain count is fixed by the data
+size, not by the number of workers, so the same seed gives the same file on any machine
+with any ``--workers``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import NhError
+from .files import arrays_digest, savez_deterministic
+from .problem import Problem, load_problem
+
+FORMAT = "nhcodegen-dataset"
+FORMAT_VERSION = 1
+SAMPLES_PER_CHAIN = 500
+TIGHTENING_TOLERANCE = 1e-6  # IPOPT relaxes bounds by bound_relax_factor (1e-8, relative)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataSpec:
+    problem: str  # built-in name or model file path: workers rebuild the problem from it
+    horizon: int
+    tail: int
+    gamma: float
+    samples: int
+    val: int
+    seed: int
+    fresh_prob: float = 0.1
+
+    def check(self, problem: Problem) -> None:
+        if self.horizon < 1 or self.tail < 1:
+            raise NhError(f"--horizon {self.horizon} --tail {self.tail}: both must be at least 1")
+        if self.samples < 1 or self.val < 0:
+            raise NhError(f"--samples {self.samples} --val {self.val}: need at least one training sample and val >= 0")
+        if not 0.0 <= self.fresh_prob <= 1.0:
+            raise NhError(f"fresh probability {self.fresh_prob}: must be in [0, 1]")
+        half_width = (problem.x_ub - problem.x_lb) / 2
+        if not np.isfinite(self.gamma) or self.gamma < 0 or (self.gamma >= half_width).any():
+            i = int(np.argmin(half_width))
+            raise NhError(f"--gamma {self.gamma}: must be >= 0 and smaller than every half-width of the state box "
+                          f"(the smallest is {half_width[i]:g} for {problem.state_names[i]})")
+
+
+def _chain_sizes(n: int) -> list[int]:
+    chains = max(1, -(-n // SAMPLES_PER_CHAIN))
+    base, extra = divmod(n, chains)
+    return [base + (1 if i < extra else 0) for i in range(chains)]
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(spec: DataSpec, queue) -> None:
+    from .controllers import PythonMPC
+    from .ocp import OCP, OCPSpec
+
+    problem = load_problem(spec.problem)
+    ocp = OCP(problem, OCPSpec("phi_gamma", spec.horizon, spec.tail, spec.gamma))
+    _WORKER.update(problem=problem, ocp=ocp, mpc=PythonMPC(ocp), queue=queue, fresh_prob=spec.fresh_prob)
+
+
+def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.ndarray]:
+    n, seed_seq, chain_id = args
+    problem, ocp, mpc, queue, fresh_prob = (_WORKER[k] for k in ("problem", "ocp", "mpc", "queue", "fresh_prob"))
+    rng = np.random.default_rng(seed_seq)
+    lo = problem.sample_center - problem.sample_halfwidth
+    hi = problem.sample_center + problem.sample_halfwidth
+    X, U, iters, fresh_flags = [], [], [], []
+    failures = 0
+    x, guess, fresh = rng.uniform(lo, hi), None, True
+    reported = 0
+    while len(X) < n:
+        sol, info = mpc.solve(x, guess)
+        if info.success:
+            w = np.asarray(sol["x"]).reshape(-1)
+            X.append(ocp.states(w))
+            U.append(ocp.inputs(w))
+            iters.append(info.iterations)
+            fresh_flags.append(fresh)
+            if rng.uniform() < fresh_prob:
+                x, guess, fresh = rng.uniform(lo, hi), None, True
+            else:
+                x, guess, fresh = X[-1][1].copy(), ocp.shift(w), False
+        else:
+            failures += 1
+            x, guess, fresh = rng.uniform(lo, hi), None, True
+        if queue is not None and len(X) - reported >= 20:
+            queue.put(len(X) - reported)
+            reported = len(X)
+    if queue is not None and len(X) > reported:
+        queue.put(len(X) - reported)
+    return {"X": np.array(X), "U": np.array(U), "iterations": np.array(iters, dtype=np.int64),
+            "fresh": np.array(fresh_flags), "failures": np.int64(failures), "chain": np.int64(chain_id)}
+
+
+def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress: bool = True,
+             command: str | None = None) -> dict[str, Any]:
+    """Run all chains, verify the tightening, and write the data set atomically."""
+    problem = load_problem(spec.problem)
+    spec.check(problem)
+    workers = workers or os.cpu_count() or 1
+    root = np.random.SeedSequence(spec.seed)
+    train_seq, val_seq = root.spawn(2)
+    jobs = []
+    for split, seq, n in (("train", train_seq, spec.samples), ("val", val_seq, spec.val)):
+        if n == 0:
+            continue
+        sizes = _chain_sizes(n)
+        for i, (size, child) in enumerate(zip(sizes, seq.spawn(len(sizes)))):
+            jobs.append((split, (size, child, len(jobs))))
+    t0 = time.perf_counter()
+    results: list[dict[str, np.ndarray]] = []
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Manager().Queue() if progress else None
+    total = spec.samples + spec.val
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(spec, queue)) as pool:
+            futures = [pool.submit(_run_chain, job) for _, job in jobs]
+            while True:
+                done = all(f.done() for f in futures)
+                if queue is not None:
+                    while not queue.empty():
+                        bar.update(queue.get())
+                if done:
+                    break
+                time.sleep(0.1)
+            results = [f.result() for f in futures]
+    finally:
+        if bar:
+            bar.close()
+    elapsed = time.perf_counter() - t0
+
+    splits: dict[str, dict[str, np.ndarray]] = {}
+    for split in ("train", "val"):
+        chunk = [r for (s, _), r in zip(jobs, results) if s == split]
+        if not chunk:
+            continue
+        splits[split] = {k: np.concatenate([r[k] for r in chunk]) for k in ("X", "U", "iterations", "fresh")}
+        splits[split]["chain"] = np.concatenate([np.full(len(r["X"]), r["chain"]) for r in chunk])
+
+    # the point of Phi_gamma: every stored tail state lies in the tightened box
+    worst = 0.0
+    for data in splits.values():
+        tail = data["X"][:, spec.horizon + 1:, :]
+        excess = np.maximum(tail - (problem.x_ub - spec.gamma), (problem.x_lb + spec.gamma) - tail)
+        worst = max(worst, float(excess.max()))
+    if worst > TIGHTENING_TOLERANCE:
+        raise NhError(f"datagen: a stored tail state leaves the tightened box by {worst:.3g} (> {TIGHTENING_TOLERANCE}); "
+                      "the solver returned an inaccurate optimum, lower the IPOPT tolerance")
+
+    arrays: dict[str, np.ndarray] = {}
+    for split, data in splits.items():
+        for k, v in data.items():
+            arrays[f"{split}_{k}"] = v
+    failures = int(sum(int(r["failures"]) for r in results))
+    stats = {
+        "failures": failures,
+        "solves": int(total + failures),
+        "iterations_mean": float(np.mean(np.concatenate([d["iterations"] for d in splits.values()]))),
+        "fresh_fraction": float(np.mean(np.concatenate([d["fresh"] for d in splits.values()]))),
+        "chains": len(jobs),
+        "max_tail_excess_over_tightened_box": worst,
+    }
+    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **dataclasses.asdict(spec),
+            "problem_settings": {k: v for k, v in problem.describe().items() if k != "dynamics"},
+            "problem_digest": problem.digest(), "solver": stats, "content_hash": arrays_digest(arrays),
+            "command": command}
+    arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+    savez_deterministic(out, arrays)
+    return {"path": str(out), "seconds": elapsed, "samples": spec.samples, "val": spec.val, **stats,
+            "content_hash": meta["content_hash"], "tightening_verified": True}
+
+
+@dataclasses.dataclass
+class Dataset:
+    meta: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def horizon(self) -> int:
+        return int(self.meta["horizon"])
+
+    @property
+    def tail(self) -> int:
+        return int(self.meta["tail"])
+
+    def split(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        if f"{name}_X" not in self.arrays:
+            raise NhError(f"data set has no {name!r} split; regenerate it with --val > 0")
+        return self.arrays[f"{name}_X"], self.arrays[f"{name}_U"]
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    path = Path(path)
+    if not path.is_file():
+        raise NhError(f"data file {path}: does not exist; create it with nhcodegen datagen")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: np.asarray(data[k]) for k in data.files}
+        meta = json.loads(str(arrays.pop("metadata")))
+    except Exception as exc:  # zip, npy and JSON errors all mean the same thing here
+        raise NhError(f"data file {path}: not a readable nhcodegen data set ({type(exc).__name__}); regenerate it") from None
+    if meta.get("format") != FORMAT:
+        raise NhError(f"data file {path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    if arrays_digest(arrays) != meta.get("content_hash"):
+        raise NhError(f"data file {path}: content hash mismatch (file altered or corrupt); regenerate it")
+    return Dataset(meta, arrays)

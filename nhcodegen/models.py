@@ -1,0 +1,27 @@
+"""The networks that ship with the package (trained by the project's own pipeline).
+
+The pendulum networks for (M, tail) = (8, 22) live in ``nhcodegen/data``; their
+metadata holds the exact ``datagen`` and ``train`` commands that produced them.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from .errors import NhError
+
+SHIPPED = {("pendulum", "state", 8, 22): "pendulum_state_8_22.npz",
+           ("pendulum", "cost", 8, 22): "pendulum_cost_8_22.npz",
+           ("pendulum", "imitation", 8, 22): "pendulum_imitation_8_22.npz"}
+
+
+def default_model(problem, kind: str, horizon: int, tail: int) -> Path:
+    # the imitation network maps x_0 -> u_0: it has no horizon of its own
+    key = (problem.name, kind, 8, 22) if kind == "imitation" else (problem.name, kind, horizon, tail)
+    name = SHIPPED.get(key)
+    path = Path(str(resources.files("nhcodegen.data").joinpath(name))) if name else None
+    if path is None or not path.is_file():
+        raise NhError(f"no shipped {kind} network for problem {problem.name!r} with horizon {horizon}, tail {tail}: "
+                      "train one (nhcodegen datagen, then nhcodegen train) and pass --model FILE")
+    return path

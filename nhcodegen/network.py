@@ -1,0 +1,149 @@
+"""The tail networks: a safe file format and the CasADi rebuild.
+
+A network file is one ``.npz`` holding only numeric arrays (weights, biases,
+standardisation) and one JSON string of metadata; it is read with
+``allow_pickle=False``, so loading a file never runs code.
+
+    y = out_mean + out_std * (W_L tanh(... tanh(W_1 (x - in_mean) / in_std + b_1) ...) + b_L)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .errors import NetworkFileError
+from .files import savez_deterministic
+
+FORMAT = "nhcodegen-mlp"
+FORMAT_VERSION = 1
+KINDS = ("state", "cost", "imitation")
+ACTIVATIONS = ("tanh",)
+
+
+@dataclasses.dataclass
+class MLP:
+    weights: list[np.ndarray]  # W_j of shape (n_out_j, n_in_j)
+    biases: list[np.ndarray]
+    in_mean: np.ndarray
+    in_std: np.ndarray
+    out_mean: np.ndarray
+    out_std: np.ndarray
+    metadata: dict[str, Any]
+
+    @property
+    def n_in(self) -> int:
+        return self.weights[0].shape[1]
+
+    @property
+    def n_out(self) -> int:
+        return self.weights[-1].shape[0]
+
+    @property
+    def kind(self) -> str:
+        return self.metadata["kind"]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Evaluate in numpy, for a single point (n_in,) or a batch (B, n_in)."""
+        z = (np.asarray(x, dtype=float) - self.in_mean) / self.in_std
+        for j, (W, b) in enumerate(zip(self.weights, self.biases)):
+            z = z @ W.T + b
+            if j < len(self.weights) - 1:
+                z = np.tanh(z)
+        return self.out_mean + self.out_std * z
+
+    def casadi_function(self, name: str = "tail_net") -> ca.Function:
+        """The same network as a CasADi SX function (no libtorch anywhere)."""
+        x = ca.SX.sym("x", self.n_in)
+        z = (x - ca.DM(self.in_mean)) / ca.DM(self.in_std)
+        for j, (W, b) in enumerate(zip(self.weights, self.biases)):
+            z = ca.mtimes(ca.DM(W), z) + ca.DM(b)
+            if j < len(self.weights) - 1:
+                z = ca.tanh(z)
+        y = ca.DM(self.out_mean) + ca.DM(self.out_std) * z
+        return ca.Function(name, [x], [y], ["x"], ["y"])
+
+    def digest(self) -> str:
+        """Hash of the numbers that define the function (metadata excluded)."""
+        h = hashlib.sha256()
+        for arr in [*self.weights, *self.biases, self.in_mean, self.in_std, self.out_mean, self.out_std]:
+            h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
+        return h.hexdigest()
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically: a crash leaves either the old file or the new one."""
+        path = Path(path)
+        arrays = {"in_mean": self.in_mean, "in_std": self.in_std, "out_mean": self.out_mean, "out_std": self.out_std}
+        for j, (W, b) in enumerate(zip(self.weights, self.biases)):
+            arrays[f"W{j}"] = np.asarray(W, dtype=float)
+            arrays[f"b{j}"] = np.asarray(b, dtype=float)
+        meta = dict(self.metadata, format=FORMAT, format_version=FORMAT_VERSION, layers=len(self.weights), digest=self.digest())
+        arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+        savez_deterministic(path, arrays)
+        return path
+
+
+def load_network(path: str | Path, *, kind: str | None = None, n_in: int | None = None, n_out: int | None = None) -> MLP:
+    """Load and check a network file; every failure names the file and what is wrong."""
+    path = Path(path)
+    where = f"network file {path}"
+    if not path.is_file():
+        raise NetworkFileError(f"{where}: does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: np.asarray(data[k]) for k in data.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, io.UnsupportedOperation) as exc:
+        raise NetworkFileError(f"{where}: not a readable .npz network ({type(exc).__name__}); retrain or re-download it") from None
+    if "metadata" not in arrays:
+        raise NetworkFileError(f"{where}: has no metadata entry; it was not written by nhcodegen train")
+    try:
+        meta = json.loads(str(arrays["metadata"]))
+    except json.JSONDecodeError:
+        raise NetworkFileError(f"{where}: metadata is not valid JSON") from None
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise NetworkFileError(f"{where}: format {meta.get('format')!r} v{meta.get('format_version')!r}, expected {FORMAT!r} v{FORMAT_VERSION}")
+    if meta.get("kind") not in KINDS:
+        raise NetworkFileError(f"{where}: kind {meta.get('kind')!r} is not one of {', '.join(KINDS)}")
+    if meta.get("activation", "tanh") not in ACTIVATIONS:
+        raise NetworkFileError(f"{where}: activation {meta.get('activation')!r} is not supported")
+    layers = meta.get("layers")
+    if not isinstance(layers, int) or layers < 1:
+        raise NetworkFileError(f"{where}: metadata 'layers' is missing or invalid")
+    try:
+        weights = [arrays[f"W{j}"].astype(float) for j in range(layers)]
+        biases = [arrays[f"b{j}"].astype(float) for j in range(layers)]
+        scaling = {k: arrays[k].astype(float).reshape(-1) for k in ("in_mean", "in_std", "out_mean", "out_std")}
+    except KeyError as exc:
+        raise NetworkFileError(f"{where}: array {exc.args[0]} is missing") from None
+    prev = weights[0].shape[1] if weights[0].ndim == 2 else -1
+    for j, (W, b) in enumerate(zip(weights, biases)):
+        if W.ndim != 2 or W.shape[1] != prev or b.shape != (W.shape[0],):
+            raise NetworkFileError(f"{where}: layer {j} has inconsistent shapes W{W.shape} b{b.shape}")
+        prev = W.shape[0]
+    net = MLP(weights, biases, scaling["in_mean"], scaling["in_std"], scaling["out_mean"], scaling["out_std"], meta)
+    if scaling["in_mean"].size != net.n_in or scaling["in_std"].size != net.n_in:
+        raise NetworkFileError(f"{where}: input scaling has the wrong size")
+    if scaling["out_mean"].size != net.n_out or scaling["out_std"].size != net.n_out:
+        raise NetworkFileError(f"{where}: output scaling has the wrong size")
+    for name, arr in [*((f"W{j}", W) for j, W in enumerate(weights)), *((f"b{j}", b) for j, b in enumerate(biases)), *scaling.items()]:
+        if not np.isfinite(arr).all():
+            raise NetworkFileError(f"{where}: {name} contains NaN or Inf")
+    if (scaling["in_std"] <= 0).any() or (scaling["out_std"] <= 0).any():
+        raise NetworkFileError(f"{where}: standardisation has a non-positive scale")
+    if meta.get("digest") not in (None, net.digest()):
+        raise NetworkFileError(f"{where}: weights do not match the stored digest (file altered or corrupt)")
+    if kind is not None and net.kind != kind:
+        raise NetworkFileError(f"{where}: is a {net.kind!r} network, this controller needs a {kind!r} network")
+    if n_in is not None and net.n_in != n_in:
+        raise NetworkFileError(f"{where}: takes {net.n_in} inputs, the problem needs {n_in}")
+    if n_out is not None and net.n_out != n_out:
+        raise NetworkFileError(f"{where}: gives {net.n_out} outputs, this horizon needs {n_out} (check --horizon/--tail against the network's M={meta.get('horizon')}, tail={meta.get('tail')})")
+    return net

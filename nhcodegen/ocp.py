@@ -1,0 +1,193 @@
+"""OCP builder: one multiple-shooting NLP for every controller variant.
+
+Decision vector (interleaved, which keeps the KKT matrix banded)::
+
+    w = [x_0, u_0, x_1, u_1, ..., x_{M-1}, u_{M-1}, x_M]
+
+Constraints ``g = [x_0 - x_init, x_{k+1} - F(x_k, u_k) (k < M), tail bounds]``; the
+initial state is the parameter ``p = x_init``, so one NLP serves every solve.
+
+Variants (``controller``):
+
+* ``baseline`` / ``short``: the plain OCP with horizon N or M (terminal weight P).
+* ``nh``: x~_{M+1..N} = f_s(x_M) closes the problem with the cost sum x~'Q x~ (the last
+  one weighted by P) and hard bounds x~ in X; ``nh-nobounds`` drops the bounds.
+* ``cost``: f_c(x_M) = [tail state cost, tail input cost] is added to the objective.
+* ``phi_gamma``: the data-generation OCP of horizon M + tail whose stages after M use
+  the box tightened by gamma (infinity-norm ball).
+
+The same CasADi expressions feed the pure-Python solver (``casadi.nlpsol``) and the
+C code generator, so the two backends solve the same problem by construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .errors import NhError
+from .network import MLP
+from .problem import Problem
+
+CONTROLLERS = ("baseline", "short", "nh", "nh-nobounds", "cost", "imitation")
+OPTIMISING = ("baseline", "short", "nh", "nh-nobounds", "cost")
+NETWORK_KIND = {"nh": "state", "nh-nobounds": "state", "cost": "cost", "imitation": "imitation"}
+
+# IPOPT settings shared by both backends (the C side passes the same strings).
+DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
+    "tol": 1e-8,
+    "max_iter": 3000,
+}
+
+
+# x_init outside the state box by more than this (times max(1, |bound|)) is rejected
+# without a solve; less is IPOPT's own bound relaxation (bound_relax_factor 1e-8).
+X0_BOUND_TOL = 1e-6
+
+
+def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:
+    tol_lb = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_lb))
+    tol_ub = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_ub))
+    return bool(np.any(x < problem.x_lb - tol_lb) or np.any(x > problem.x_ub + tol_ub))
+
+
+@dataclasses.dataclass(frozen=True)
+class OCPSpec:
+    controller: str
+    horizon: int  # shooting intervals with the real model (N for baseline, M otherwise)
+    tail: int = 0  # stages given by the network (nh, nh-nobounds, cost) or tightened (phi_gamma)
+    gamma: float = 0.0  # tightening of the tail stages (phi_gamma only)
+
+    def __post_init__(self) -> None:
+        if self.controller not in (*OPTIMISING, "phi_gamma"):
+            raise NhError(f"controller {self.controller!r}: not an optimisation-based controller; choose one of {', '.join(OPTIMISING)}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
+            raise NhError(f"--horizon {self.horizon}: must be a positive integer")
+        if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
+            raise NhError(f"--tail {self.tail}: must be a non-negative integer")
+        needs_tail = self.controller in ("nh", "nh-nobounds", "cost", "phi_gamma")
+        if needs_tail and self.tail < 1:
+            raise NhError(f"--tail {self.tail}: the {self.controller} controller needs a tail of at least 1 stage")
+        if not needs_tail and self.tail != 0:
+            raise NhError(f"--tail {self.tail}: the {self.controller} controller has no tail; use --tail 0")
+        if not np.isfinite(self.gamma) or self.gamma < 0:
+            raise NhError(f"--gamma {self.gamma}: must be a non-negative number")
+
+    @property
+    def total_horizon(self) -> int:
+        return self.horizon + self.tail
+
+
+class OCP:
+    """The NLP of one controller, built once; solves differ only in ``p`` and the start."""
+
+    def __init__(self, problem: Problem, spec: OCPSpec, network: MLP | None = None,
+                 ipopt_options: dict[str, Any] | None = None):
+        self.problem, self.spec, self.network = problem, spec, network
+        self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
+        nx, nu, M = problem.nx, problem.nu, spec.horizon
+        if spec.controller == "phi_gamma":
+            M = spec.total_horizon
+        self.nx, self.nu, self.M = nx, nu, M
+        self._check_network()
+
+        # index maps into w
+        self.x_index = [np.arange(k * (nx + nu), k * (nx + nu) + nx) for k in range(M + 1)]
+        self.u_index = [np.arange(k * (nx + nu) + nx, (k + 1) * (nx + nu)) for k in range(M)]
+        self.n_w = M * (nx + nu) + nx
+
+        w = ca.MX.sym("w", self.n_w)
+        p = ca.MX.sym("x_init", nx)
+        xs = [w[int(i[0]): int(i[-1]) + 1] for i in self.x_index]
+        us = [w[int(i[0]): int(i[-1]) + 1] for i in self.u_index]
+        step = problem.step_function()
+        Q, R, P = (ca.DM(a) for a in (problem.Q, problem.R, problem.P))
+
+        f = 0
+        g = [xs[0] - p]
+        for k in range(M):
+            f += ca.bilin(Q, xs[k], xs[k]) + ca.bilin(R, us[k], us[k])
+            g.append(step(xs[k], us[k]) - xs[k + 1])
+        lbw = np.tile(np.concatenate([problem.x_lb, problem.u_lb]), M)
+        ubw = np.tile(np.concatenate([problem.x_ub, problem.u_ub]), M)
+        lbw, ubw = np.concatenate([lbw, problem.x_lb]), np.concatenate([ubw, problem.x_ub])
+        lbg, ubg = [np.zeros(nx * (M + 1))], [np.zeros(nx * (M + 1))]
+
+        self.tail_function: ca.Function | None = None
+        ctrl = spec.controller
+        if ctrl in ("baseline", "short", "phi_gamma"):
+            f += ca.bilin(P, xs[M], xs[M])
+            if ctrl == "phi_gamma":
+                for k in range(spec.horizon + 1, M + 1):
+                    lbw[self.x_index[k]] = problem.x_lb + spec.gamma
+                    ubw[self.x_index[k]] = problem.x_ub - spec.gamma
+        elif ctrl in ("nh", "nh-nobounds"):
+            net = self.network.casadi_function("tail_net")
+            tail = net(xs[M])
+            self.tail_function = ca.Function("tail_states", [w], [tail])
+            f += ca.bilin(Q, xs[M], xs[M])
+            for j in range(spec.tail):
+                xt = tail[j * nx:(j + 1) * nx]
+                f += ca.bilin(P if j == spec.tail - 1 else Q, xt, xt)
+            if ctrl == "nh":
+                g.append(tail)
+                lbg.append(np.tile(problem.x_lb, spec.tail))
+                ubg.append(np.tile(problem.x_ub, spec.tail))
+        elif ctrl == "cost":
+            net = self.network.casadi_function("tail_cost_net")
+            c = net(xs[M])
+            f += ca.bilin(Q, xs[M], xs[M]) + c[0] + c[1]
+
+        self.w, self.p, self.f, self.g = w, p, f, ca.vertcat(*g)
+        self.lbw, self.ubw = lbw, ubw
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.n_g = self.g.shape[0]
+        self.nlp = {"x": w, "p": p, "f": f, "g": self.g}
+
+    def _check_network(self) -> None:
+        kind = NETWORK_KIND.get(self.spec.controller)
+        if kind is None:
+            return
+        if self.network is None:
+            raise NhError(f"controller {self.spec.controller!r} needs a {kind} network: pass --model FILE")
+        n_out = {"state": self.nx * self.spec.tail, "cost": 2}[kind]
+        if self.network.kind != kind:
+            raise NhError(f"network: is a {self.network.kind!r} network, controller {self.spec.controller!r} needs {kind!r}")
+        if self.network.n_in != self.nx or self.network.n_out != n_out:
+            raise NhError(f"network: maps {self.network.n_in} -> {self.network.n_out}, the {self.spec.controller} controller with tail {self.spec.tail} needs {self.nx} -> {n_out}")
+
+    # ---- solver construction ------------------------------------------------
+    def nlpsol(self, *, expand: bool = True, extra: dict[str, Any] | None = None) -> ca.Function:
+        ipopt = {"print_level": 0, "sb": "yes", **self.ipopt_options, **(extra or {})}
+        opts = {"ipopt": ipopt, "print_time": False, "expand": expand, "error_on_fail": False}
+        return ca.nlpsol(f"nhmpc_{self.spec.controller.replace('-', '_')}", "ipopt", self.nlp, opts)
+
+    # ---- trajectories ----------------------------------------------------------
+    def initial_guess(self, x_init: np.ndarray) -> np.ndarray:
+        w0 = np.zeros(self.n_w)
+        for idx in self.x_index:
+            w0[idx] = x_init
+        return w0
+
+    def shift(self, w_opt: np.ndarray) -> np.ndarray:
+        """Shift the primal solution one stage forward; the last stage is repeated."""
+        w = np.empty_like(w_opt)
+        for k in range(self.M + 1):
+            w[self.x_index[k]] = w_opt[self.x_index[min(k + 1, self.M)]]
+        for k in range(self.M):
+            w[self.u_index[k]] = w_opt[self.u_index[min(k + 1, self.M - 1)]]
+        return w
+
+    def states(self, w: np.ndarray) -> np.ndarray:
+        """Predicted states x_0..x_M (M+1, nx), followed by the network tail if there is one."""
+        xs = np.array([w[i] for i in self.x_index])
+        if self.tail_function is not None:
+            tail = np.asarray(self.tail_function(w)).reshape(self.spec.tail, self.nx)
+            xs = np.vstack([xs, tail])
+        return xs
+
+    def inputs(self, w: np.ndarray) -> np.ndarray:
+        return np.array([w[i] for i in self.u_index])

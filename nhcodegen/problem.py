@@ -1,0 +1,265 @@
+"""Problem definition: typed, validated data for an optimal control problem.
+
+A :class:`Problem` is plain data (names, dynamics, costs, bounds, sampling time,
+horizons). It is validated once, on construction, so every later stage of the
+pipeline can trust it. The built-in pendulum and any user model file produce the
+same type; nothing downstream special-cases either.
+
+A user model file is a Python file defining ``problem() -> Problem``::
+
+    import casadi as ca
+    from nhcodegen.problem import Problem
+
+    def problem():
+        def f(x, u):
+            return ca.vertcat(x[1], u[0] - ca.sin(x[0]))
+        return Problem(name="my_model", state_names=("q", "dq"), input_names=("tau",),
+                       dynamics=f, ts=0.05, Q=[1, 0.1], R=[0.01], ...)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import json
+import keyword
+import re
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .errors import ProblemError
+
+_C_IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _as_vector(value: Any, length: int, field: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ProblemError(f"problem.{field}: must be a list of {length} numbers, got {value!r}") from None
+    if arr.size != length:
+        raise ProblemError(f"problem.{field}: expected {length} values, got {arr.size}")
+    if np.isnan(arr).any():
+        raise ProblemError(f"problem.{field}: contains NaN")
+    return arr
+
+
+def _as_weight(value: Any, n: int, field: str) -> np.ndarray:
+    """Accept a diagonal (n values) or a full n x n matrix; return the matrix."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ProblemError(f"problem.{field}: must be numbers, got {value!r}") from None
+    if arr.ndim <= 1 and arr.size == n:
+        arr = np.diag(arr.reshape(-1))
+    if arr.shape != (n, n):
+        raise ProblemError(f"problem.{field}: expected {n} diagonal values or a {n}x{n} matrix, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ProblemError(f"problem.{field}: contains NaN or Inf")
+    if not np.allclose(arr, arr.T):
+        raise ProblemError(f"problem.{field}: must be symmetric")
+    if np.linalg.eigvalsh(arr).min() < -1e-12:
+        raise ProblemError(f"problem.{field}: must be positive semidefinite (a weight is negative)")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """An optimal control problem with box bounds and quadratic costs.
+
+    dynamics: continuous-time ``xdot = f(x, u)``, either a ``casadi.Function`` with two
+    inputs (x, u) and one output, or a Python callable taking CasADi symbols.
+    Q, R, P: stage state, stage input and terminal weights (diagonal values or matrices).
+    x_lb/x_ub, u_lb/u_ub: boxes on every predicted state (including x_N) and input.
+    horizon: baseline horizon N; short_horizon: M; ts: sampling time; substeps: RK4
+    substeps per interval. sample_center/sample_halfwidth: the box that data
+    generation draws fresh initial states from.
+    """
+
+    name: str
+    state_names: Sequence[str]
+    input_names: Sequence[str]
+    dynamics: Any
+    ts: float
+    Q: Any
+    R: Any
+    x_lb: Any
+    x_ub: Any
+    u_lb: Any
+    u_ub: Any
+    x_init: Any
+    P: Any = None
+    substeps: int = 4
+    integrator: str = "rk4"
+    horizon: int = 30
+    short_horizon: int = 8
+    steps: int = 250
+    sample_center: Any = None
+    sample_halfwidth: Any = None
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
+        if not isinstance(self.name, str) or not _C_IDENTIFIER.match(self.name):
+            raise ProblemError(f"problem.name: must be a C identifier (letters, digits, _), got {self.name!r}")
+        for field in ("state_names", "input_names"):
+            names = getattr(self, field)
+            if isinstance(names, str) or not isinstance(names, Sequence) or len(names) == 0:
+                raise ProblemError(f"problem.{field}: must be a non-empty list of names")
+            for n in names:
+                if not isinstance(n, str) or not _C_IDENTIFIER.match(n) or keyword.iskeyword(n):
+                    raise ProblemError(f"problem.{field}: {n!r} is not a valid identifier (letters, digits, _)")
+            if len(set(names)) != len(names):
+                raise ProblemError(f"problem.{field}: names must be unique")
+            set_(field, tuple(names))
+        nx, nu = len(self.state_names), len(self.input_names)
+        if isinstance(self.ts, bool) or not isinstance(self.ts, (int, float)) or not np.isfinite(self.ts) or self.ts <= 0:
+            raise ProblemError(f"problem.ts: must be a positive number of seconds, got {self.ts!r}")
+        for field in ("substeps", "horizon", "short_horizon", "steps"):
+            v = getattr(self, field)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ProblemError(f"problem.{field}: must be a positive integer, got {v!r}")
+        if self.integrator != "rk4":
+            raise ProblemError(f"problem.integrator: only 'rk4' is supported, got {self.integrator!r}")
+        set_("Q", _as_weight(self.Q, nx, "Q"))
+        set_("R", _as_weight(self.R, nu, "R"))
+        set_("P", _as_weight(self.Q if self.P is None else self.P, nx, "P"))
+        for lb, ub, n in (("x_lb", "x_ub", nx), ("u_lb", "u_ub", nu)):
+            lo, hi = _as_vector(getattr(self, lb), n, lb), _as_vector(getattr(self, ub), n, ub)
+            bad = np.nonzero(lo > hi)[0]
+            if bad.size:
+                i = int(bad[0])
+                raise ProblemError(f"problem.{lb}: lower bound {lo[i]} > upper bound {hi[i]} at index {i}")
+            set_(lb, lo)
+            set_(ub, hi)
+        if not np.isfinite(self.u_lb).all() or not np.isfinite(self.u_ub).all():
+            raise ProblemError("problem.u_lb/u_ub: input bounds must be finite (the safe input policy needs them)")
+        x0 = _as_vector(self.x_init, nx, "x_init")
+        if not np.isfinite(x0).all():
+            raise ProblemError("problem.x_init: must be finite")
+        set_("x_init", x0)
+        center = np.zeros(nx) if self.sample_center is None else self.sample_center
+        half = self.sample_halfwidth
+        if half is None:
+            half = np.where(np.isfinite(self.x_ub - self.x_lb), 0.25 * (self.x_ub - self.x_lb) / 2, 1.0)
+        set_("sample_center", _as_vector(center, nx, "sample_center"))
+        set_("sample_halfwidth", _as_vector(half, nx, "sample_halfwidth"))
+        if (self.sample_halfwidth < 0).any():
+            raise ProblemError("problem.sample_halfwidth: must be non-negative")
+        set_("dynamics", self._check_dynamics(self.dynamics, nx, nu))
+
+    @staticmethod
+    def _check_dynamics(dyn: Any, nx: int, nu: int) -> ca.Function:
+        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        if isinstance(dyn, ca.Function):
+            if dyn.n_in() != 2 or dyn.n_out() != 1:
+                raise ProblemError("problem.dynamics: a casadi.Function must take (x, u) and return xdot")
+            try:
+                xdot = dyn(x, u)
+            except Exception as exc:  # CasADi raises RuntimeError with a long message
+                raise ProblemError(f"problem.dynamics: cannot be called with x ({nx}) and u ({nu}): {str(exc).splitlines()[0]}") from None
+        elif callable(dyn):
+            try:
+                xdot = ca.vertcat(dyn(x, u))
+            except Exception as exc:
+                raise ProblemError(f"problem.dynamics: calling it with CasADi symbols failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+        else:
+            raise ProblemError(f"problem.dynamics: must be callable (x, u) -> xdot, got {type(dyn).__name__}")
+        if not isinstance(xdot, (ca.SX, ca.MX, ca.DM)) or xdot.shape != (nx, 1):
+            shape = getattr(xdot, "shape", None)
+            raise ProblemError(f"problem.dynamics: must return {nx} derivatives, got shape {shape}")
+        f = ca.Function("dynamics", [x, u], [ca.SX(xdot)], ["x", "u"], ["xdot"])
+        probe = np.asarray(f(np.zeros(nx), np.zeros(nu))).reshape(-1)
+        if not np.isfinite(probe).all():
+            raise ProblemError("problem.dynamics: is not finite at x = 0, u = 0")
+        return f
+
+    # ---- derived quantities -------------------------------------------------
+    @property
+    def nx(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.input_names)
+
+    def step_function(self) -> ca.Function:
+        """Discrete dynamics x_{k+1} = F(x_k, u_k): classical RK4 with ``substeps``."""
+        x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        h = self.ts / self.substeps
+        f = self.dynamics
+        xk = x
+        for _ in range(self.substeps):
+            k1 = f(xk, u)
+            k2 = f(xk + h / 2 * k1, u)
+            k3 = f(xk + h / 2 * k2, u)
+            k4 = f(xk + h * k3, u)
+            xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.Function("step", [x, u], [xk], ["x", "u"], ["x_next"])
+
+    def stage_cost(self, x: np.ndarray, u: np.ndarray) -> float:
+        return float(x @ self.Q @ x + u @ self.R @ u)
+
+    def describe(self) -> dict:
+        """JSON-ready settings (everything but the dynamics' code), for manifests and data files."""
+        return {
+            "name": self.name,
+            "state_names": list(self.state_names),
+            "input_names": list(self.input_names),
+            "ts": self.ts,
+            "substeps": self.substeps,
+            "integrator": self.integrator,
+            "Q": self.Q.tolist(), "R": self.R.tolist(), "P": self.P.tolist(),
+            "x_lb": self.x_lb.tolist(), "x_ub": self.x_ub.tolist(),
+            "u_lb": self.u_lb.tolist(), "u_ub": self.u_ub.tolist(),
+            "x_init": self.x_init.tolist(),
+            "horizon": self.horizon, "short_horizon": self.short_horizon, "steps": self.steps,
+            "sample_center": self.sample_center.tolist(),
+            "sample_halfwidth": self.sample_halfwidth.tolist(),
+            "dynamics": self.dynamics.serialize(),
+        }
+
+    def digest(self) -> str:
+        """Content hash of the whole definition, dynamics included."""
+        blob = json.dumps(self.describe(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+
+BUILTIN = ("pendulum",)
+
+
+def load_problem(spec: str | None = None) -> Problem:
+    """A built-in name (``pendulum``) or a path to a Python file defining ``problem()``."""
+    if spec is None or spec == "pendulum":
+        from .problems.pendulum import problem
+
+        return problem()
+    path = Path(spec)
+    if not path.is_file():
+        raise ProblemError(f"--problem {spec}: no such file and not a built-in ({', '.join(BUILTIN)})")
+    module_name = f"nhcodegen_user_problem_{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:10]}"
+    try:
+        module_spec = importlib.util.spec_from_file_location(module_name, path)
+        module = importlib.util.module_from_spec(module_spec)
+        sys.modules[module_name] = module
+        module_spec.loader.exec_module(module)
+    except ProblemError:
+        raise
+    except Exception as exc:
+        raise ProblemError(f"--problem {spec}: importing the model file raised {type(exc).__name__}: {exc}") from None
+    factory: Callable[[], Problem] | None = getattr(module, "problem", None)
+    if not callable(factory):
+        raise ProblemError(f"--problem {spec}: the file must define a function problem() returning nhcodegen.Problem")
+    try:
+        result = factory()
+    except ProblemError:
+        raise
+    except Exception as exc:
+        raise ProblemError(f"--problem {spec}: problem() raised {type(exc).__name__}: {exc}") from None
+    if not isinstance(result, Problem):
+        raise ProblemError(f"--problem {spec}: problem() returned {type(result).__name__}, expected nhcodegen.Problem")
+    return result

@@ -1,0 +1,120 @@
+"""Closed-loop harness: the real plant (RK4 of the model) under any controller.
+
+The plant is integrated with the problem's own discrete step, never taken from the
+solver's predicted iterate. The trajectory cost is
+
+    J = sum_{t < T} x_t' Q x_t + u_t' R u_t
+
+over the steps taken; the run stops at the first failed solve, and J sums the
+steps before it (ARCHITECTURE.md §1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from .controllers import Controller
+from .problem import Problem
+
+
+@dataclasses.dataclass
+class ClosedLoop:
+    problem: Problem
+    controller: str
+    backend: str
+    steps: int
+    states: np.ndarray  # (steps_taken + 1, nx): x_0 .. x_T
+    inputs: np.ndarray  # (steps_taken, nu)
+    solve_time: np.ndarray  # (attempted,) seconds, including the failed solve if any
+    iterations: np.ndarray
+    statuses: list[str]
+    first_failure_step: int | None
+
+    @property
+    def steps_taken(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def feasible(self) -> bool:
+        return self.first_failure_step is None
+
+    @property
+    def cost(self) -> float:
+        p = self.problem
+        x, u = self.states[: self.steps_taken], self.inputs
+        return float(np.einsum("ti,ij,tj->", x, p.Q, x) + np.einsum("ti,ij,tj->", u, p.R, u))
+
+    @property
+    def input_violation(self) -> np.ndarray:
+        p = self.problem
+        return np.maximum(0.0, np.maximum(self.inputs - p.u_ub, p.u_lb - self.inputs)).max(axis=1, initial=0.0) if self.steps_taken else np.zeros(0)
+
+    @property
+    def state_violation(self) -> np.ndarray:
+        p = self.problem
+        return np.maximum(0.0, np.maximum(self.states - p.x_ub, p.x_lb - self.states)).max(axis=1, initial=0.0)
+
+    def summary(self, **extra: Any) -> dict[str, Any]:
+        ms = self.solve_time * 1e3
+        stat = (lambda f: float(f(ms)) if ms.size else 0.0)
+        return {
+            "controller": self.controller,
+            "backend": self.backend,
+            **extra,
+            "steps": self.steps,
+            "steps_taken": self.steps_taken,
+            "feasible": self.feasible,
+            "first_failure_step": self.first_failure_step,
+            "first_failure_time": None if self.feasible else self.first_failure_step * self.problem.ts,
+            "cost": self.cost,
+            "solve_ms": {"median": stat(np.median), "p95": stat(lambda a: np.percentile(a, 95)),
+                         "p99": stat(lambda a: np.percentile(a, 99)), "max": stat(np.max), "mean": stat(np.mean),
+                         "std": stat(np.std)},
+            "iterations": {"total": int(self.iterations.sum()), "max": int(self.iterations.max(initial=0))},
+            "max_input_violation": float(self.input_violation.max(initial=0.0)),
+            "max_state_violation": float(self.state_violation.max(initial=0.0)),
+            "max_bound_violation": float(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0))),
+            "final_state": self.states[-1].tolist(),
+            "final_state_norm": float(np.linalg.norm(self.states[-1], np.inf)),
+        }
+
+
+def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | None = None,
+                    x_init: np.ndarray | None = None, progress: bool = False,
+                    stop_on_failure: bool = True) -> ClosedLoop:
+    steps = problem.steps if steps is None else steps
+    x = np.array(problem.x_init if x_init is None else x_init, dtype=float)
+    plant = problem.step_function()
+    controller.reset()
+    states, inputs, times, iters, statuses = [x.copy()], [], [], [], []
+    failure = None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=f"{controller.name} [{controller.backend}]", unit="step", leave=False)
+    try:
+        for t in range(steps):
+            u, info = controller(x)
+            times.append(info.solve_time)
+            iters.append(info.iterations)
+            statuses.append(info.status)
+            if not info.success:
+                failure = t
+                if stop_on_failure:
+                    break
+            u = np.asarray(u, dtype=float).reshape(problem.nu)
+            x = np.asarray(plant(x, u)).reshape(-1)
+            states.append(x.copy())
+            inputs.append(u.copy())
+            if bar:
+                bar.update()
+    finally:
+        if bar:
+            bar.close()
+    return ClosedLoop(problem, controller.name, controller.backend, steps, np.array(states),
+                      np.array(inputs).reshape(-1, problem.nu), np.array(times), np.array(iters, dtype=int),
+                      statuses, failure)

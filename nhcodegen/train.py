@@ -1,0 +1,248 @@
+"""Training the tail networks with PyTorch (CPU), and choosing seeds by closed loop.
+
+* state:     x_M -> x_{M+1..N} (nx * tail outputs, stage-major)
+* cost:      x_M -> [sum_{k=M+1}^{N} x_k'Q x_k (x_N with P), sum_{k=M}^{N-1} u_k'R u_k]
+* imitation: x_0 -> u_0
+
+Inputs and outputs are standardised inside the model (saved with it), the loss is MSE
+on standardised labels, the optimiser Adam. Seeds train in parallel processes with
+one torch thread each: a 3 x 32 MLP is far too small for intra-op threading to pay,
+so two processes on two cores beat one process with two threads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .dataset import Dataset, load_dataset
+from .errors import NhError
+from .files import write_text_atomic
+from .network import MLP
+from .problem import Problem, load_problem
+
+KIND_CONTROLLER = {"state": "nh", "cost": "cost", "imitation": "imitation"}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainSpec:
+    kind: str
+    epochs: int = 2500
+    hidden: tuple[int, ...] = (32, 32, 32)
+    batch_size: int = 512
+    lr: float = 3e-3
+    lr_final: float = 1e-5
+    weight_decay: float = 0.0
+
+    def check(self) -> None:
+        if self.kind not in KIND_CONTROLLER:
+            raise NhError(f"--kind {self.kind}: choose one of {', '.join(KIND_CONTROLLER)}")
+        if self.epochs < 1:
+            raise NhError(f"--epochs {self.epochs}: must be at least 1")
+        if not self.hidden or min(self.hidden) < 1:
+            raise NhError(f"--hidden {self.hidden}: need at least one layer of at least one unit")
+        if self.batch_size < 1 or not (self.lr > 0):
+            raise NhError("--batch-size and --lr must be positive")
+
+
+def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
+    X, U = data.split(split)
+    M = data.horizon
+    if kind == "state":
+        return X[:, M], X[:, M + 1:].reshape(len(X), -1)
+    if kind == "cost":
+        tail = X[:, M + 1:]
+        state_cost = np.einsum("ski,ij,skj->s", tail[:, :-1], problem.Q, tail[:, :-1])
+        state_cost += np.einsum("si,ij,sj->s", tail[:, -1], problem.P, tail[:, -1])
+        input_cost = np.einsum("ski,ij,skj->s", U[:, M:], problem.R, U[:, M:])
+        return X[:, M], np.stack([state_cost, input_cost], axis=1)
+    return X[:, 0], U[:, 0]
+
+
+def r2_score(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """Mean over outputs of 1 - SS_res / SS_tot (outputs with no variance are skipped)."""
+    ss_tot = ((y - y.mean(axis=0)) ** 2).sum(axis=0)
+    ss_res = ((y - y_hat) ** 2).sum(axis=0)
+    keep = ss_tot > 1e-12 * max(1.0, float(ss_tot.max()))
+    return float(np.mean(1.0 - ss_res[keep] / ss_tot[keep]))
+
+
+def _standardiser(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mean, std = a.mean(axis=0), a.std(axis=0)
+    return mean, np.where(std > 1e-8, std, 1.0)
+
+
+def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, progress=None) -> MLP:
+    """Train one MLP; ``progress(epoch, loss)`` is called every few epochs."""
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    in_mean, in_std = _standardiser(features)
+    out_mean, out_std = _standardiser(labels)
+    xs = torch.as_tensor((features - in_mean) / in_std, dtype=torch.float32)
+    ys = torch.as_tensor((labels - out_mean) / out_std, dtype=torch.float32)
+    layers: list[Any] = []
+    width = xs.shape[1]
+    for h in spec.hidden:
+        layers += [torch.nn.Linear(width, h), torch.nn.Tanh()]
+        width = h
+    layers.append(torch.nn.Linear(width, ys.shape[1]))
+    model = torch.nn.Sequential(*layers)
+    opt = torch.optim.Adam(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
+    # cosine decay from lr to lr_final: late epochs refine instead of jittering
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=spec.epochs, eta_min=spec.lr_final)
+    n = xs.shape[0]
+    loss_fn = torch.nn.MSELoss()
+    for epoch in range(spec.epochs):
+        perm = torch.randperm(n, generator=gen)
+        total = 0.0
+        for start in range(0, n, spec.batch_size):
+            idx = perm[start:start + spec.batch_size]
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(model(xs[idx]), ys[idx])
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+        sched.step()
+        if progress is not None and (epoch % 10 == 9 or epoch == spec.epochs - 1):
+            progress(epoch + 1, total / n)
+    linears = [m for m in model if isinstance(m, torch.nn.Linear)]
+    return MLP([m.weight.detach().double().numpy().copy() for m in linears],
+               [m.bias.detach().double().numpy().copy() for m in linears],
+               in_mean, in_std, out_mean, out_std, {"kind": spec.kind, "activation": "tanh"})
+
+
+def evaluate(net: MLP, problem: Problem, data: Dataset, kind: str, gamma: float) -> dict[str, Any]:
+    xv, yv = features_labels(problem, data, kind, "val")
+    pred = net(xv)
+    metrics: dict[str, Any] = {"r2_val": r2_score(yv, pred), "mse_val": float(np.mean((yv - pred) ** 2))}
+    xt, yt = features_labels(problem, data, kind, "train")
+    metrics["r2_train"] = r2_score(yt, net(xt))
+    if kind == "state":
+        err = np.abs(pred - yv).max(axis=1)  # infinity norm per sample
+        metrics.update(assumption1_max_inf_error=float(err.max()), assumption1_gamma=gamma,
+                       assumption1_fraction_within_gamma=float(np.mean(err < gamma)),
+                       assumption1_holds_on_val=bool(err.max() < gamma))
+    return metrics
+
+
+def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: int) -> dict[str, Any]:
+    """Closed-loop result used to rank seeds: feasible first, then longer survival, then J."""
+    from .controllers import ImitationController, PythonMPC
+    from .ocp import OCP, OCPSpec
+    from .simulate import run_closed_loop
+
+    ctrl = KIND_CONTROLLER[kind]
+    if ctrl == "imitation":
+        controller = ImitationController(problem, net)
+    else:
+        controller = PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), net))
+    s = run_closed_loop(problem, controller).summary()
+    return {k: s[k] for k in ("feasible", "steps_taken", "first_failure_step", "cost", "max_input_violation", "max_state_violation", "final_state_norm")}
+
+
+def rank_key(closed_loop: dict[str, Any]) -> tuple:
+    return (not closed_loop["feasible"], -closed_loop["steps_taken"], closed_loop["cost"])
+
+
+_W: dict[str, Any] = {}
+
+
+def _init(data_path: str, queue) -> None:
+    data = load_dataset(data_path)
+    _W.update(data=data, problem=load_problem(data.meta["problem"]), queue=queue)
+
+
+def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
+    spec, seed = args
+    data, problem, queue = _W["data"], _W["problem"], _W["queue"]
+    x, y = features_labels(problem, data, spec.kind, "train")
+    last = [0]
+
+    def progress(epoch, loss):
+        if queue is not None:
+            queue.put((seed, epoch - last[0], loss))
+        last[0] = epoch
+
+    t0 = time.perf_counter()
+    net = fit(x, y, spec, seed, progress)
+    seconds = time.perf_counter() - t0
+    metrics = evaluate(net, problem, data, spec.kind, float(data.meta["gamma"]))
+    cl = closed_loop_rank(net, problem, spec.kind, data.horizon, data.tail)
+    return {"seed": seed, "weights": net.weights, "biases": net.biases,
+            "scaling": (net.in_mean, net.in_std, net.out_mean, net.out_std),
+            "metrics": metrics, "closed_loop": cl, "train_seconds": seconds}
+
+
+def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
+          workers: int | None = None, progress: bool = True, command: str | None = None) -> dict[str, Any]:
+    spec.check()
+    if seeds < 1 or not 1 <= keep <= seeds:
+        raise NhError(f"--seeds {seeds} --keep {keep}: need 1 <= keep <= seeds")
+    data = load_dataset(data_path)
+    problem = load_problem(data.meta["problem"])
+    if problem.digest() != data.meta.get("problem_digest"):
+        raise NhError(f"data file {data_path}: was generated for a different definition of problem {problem.name!r}; regenerate it")
+    out_dir = Path(out_dir)
+    workers = min(seeds, workers or os.cpu_count() or 1)
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Manager().Queue() if progress else None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=seeds * spec.epochs, desc=f"train {spec.kind}", unit="epoch", smoothing=0.05)
+    t0 = time.perf_counter()
+    losses: dict[int, float] = {}
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init, initargs=(str(data_path), queue)) as pool:
+            futures = [pool.submit(_train_seed, (spec, s)) for s in range(seeds)]
+            while True:
+                done = all(f.done() for f in futures)
+                if queue is not None:
+                    while not queue.empty():
+                        seed, n, loss = queue.get()
+                        losses[seed] = loss
+                        bar.update(n)
+                        bar.set_postfix(loss=f"{min(losses.values()):.2e}")
+                if done:
+                    break
+                time.sleep(0.2)
+            results = [f.result() for f in futures]
+    finally:
+        if bar:
+            bar.close()
+    elapsed = time.perf_counter() - t0
+    results.sort(key=lambda r: (rank_key(r["closed_loop"]), r["seed"]))
+    kept = results[:keep]
+    base = f"{problem.name}_{spec.kind}_{data.horizon}_{data.tail}"
+    saved = []
+    for rank, r in enumerate(kept):
+        meta = {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
+                "problem_digest": problem.digest(), "state_names": list(problem.state_names),
+                "horizon": data.horizon, "tail": data.tail, "gamma": data.meta["gamma"],
+                "data_hash": data.meta["content_hash"], "data_command": data.meta.get("command"),
+                "train_command": command, "training": {**dataclasses.asdict(spec), "seed": r["seed"], "seeds": seeds, "keep": keep,
+                                                       "seconds": r["train_seconds"]},
+                "metrics": r["metrics"], "closed_loop": r["closed_loop"], "rank": rank}
+        net = MLP(r["weights"], r["biases"], *r["scaling"], meta)
+        path = net.save(out_dir / f"{base}_seed{r['seed']}.npz")
+        saved.append(str(path))
+    report = {"kind": spec.kind, "data": str(data_path), "seconds": elapsed, "workers": workers,
+              "seeds": [{"seed": r["seed"], "kept": r in kept, **r["metrics"], "closed_loop": r["closed_loop"],
+                         "train_seconds": r["train_seconds"]} for r in sorted(results, key=lambda r: r["seed"])],
+              "kept": saved, "best": saved[0]}
+    write_text_atomic(out_dir / f"{base}_train.json", json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return report
