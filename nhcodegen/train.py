@@ -112,7 +112,7 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
             loss = loss_fn(model(xs[idx]), ys[idx])
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
         sched.step()
         if progress is not None and (epoch % 10 == 9 or epoch == spec.epochs - 1):
             progress(epoch + 1, total / n)

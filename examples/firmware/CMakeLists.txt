@@ -1,0 +1,18 @@
+# Firmware example: links a generated controller's libnhmpc.a, IPOPT and libm; nothing else.
+#   cmake -S examples/firmware -B build/fw -DNHMPC_BUILD_DIR=/path/to/build && cmake --build build/fw
+cmake_minimum_required(VERSION 3.13)
+project(nhmpc_firmware_example C)
+if(NOT TARGET nhmpc)
+    set(NHMPC_BUILD_DIR "" CACHE PATH "directory made by nhcodegen build")
+    if(NOT EXISTS "${NHMPC_BUILD_DIR}/libnhmpc.a")
+        message(FATAL_ERROR "set NHMPC_BUILD_DIR to a directory made by nhcodegen build (no libnhmpc.a in '${NHMPC_BUILD_DIR}')")
+    endif()
+    add_library(nhmpc STATIC IMPORTED)
+    set_target_properties(nhmpc PROPERTIES IMPORTED_LOCATION "${NHMPC_BUILD_DIR}/libnhmpc.a"
+        INTERFACE_INCLUDE_DIRECTORIES "${NHMPC_BUILD_DIR};/usr/include/coin"
+        INTERFACE_LINK_LIBRARIES "ipopt;m")
+endif()
+add_executable(firmware_pendulum firmware_pendulum.c)
+set_target_properties(firmware_pendulum PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
+target_compile_options(firmware_pendulum PRIVATE -O2 -Wall -Wextra -Werror -pedantic)
+target_link_libraries(firmware_pendulum PRIVATE nhmpc)

@@ -1,0 +1,50 @@
+"""Figures: closed-loop trajectories in the arrangement of the paper's Fig. 3."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+
+def plot_closed_loops(results: Sequence, path: str | Path, title: str = "") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    problem = results[0].problem
+    rows = problem.nx + problem.nu + 1
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 1.6 * rows), sharex=True)
+    for r in results:
+        label = f"{r.controller} ({r.backend})"
+        t = np.arange(len(r.states)) * problem.ts
+        for i, name in enumerate(problem.state_names):
+            line, = axes[i].plot(t, r.states[:, i], label=label)
+            if not r.feasible:
+                axes[i].plot(t[-1], r.states[-1, i], "*", color=line.get_color(), markersize=12)
+        tu = np.arange(len(r.inputs)) * problem.ts
+        for j, name in enumerate(problem.input_names):
+            axes[problem.nx + j].step(tu, r.inputs[:, j], where="post", label=label)
+        ts = np.arange(len(r.solve_time)) * problem.ts
+        axes[-1].plot(ts, r.solve_time * 1e3, label=label)
+    for i, name in enumerate(problem.state_names):
+        axes[i].set_ylabel(name)
+    for j, name in enumerate(problem.input_names):
+        ax = axes[problem.nx + j]
+        ax.set_ylabel(name)
+        for b in (problem.u_lb[j], problem.u_ub[j]):
+            ax.axhline(b, color="grey", linestyle=":", linewidth=0.8)
+    axes[-1].set_ylabel("solve [ms]")
+    axes[-1].set_yscale("log")
+    axes[-1].set_xlabel("time [s]")
+    axes[0].legend(loc="upper right", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from nhcodegen.dataset import DataSpec, generate, load_dataset
+from nhcodegen.errors import NhError
+
+
+def test_tail_states_satisfy_tightened_box(small_dataset, pendulum):
+    data = load_dataset(small_dataset)
+    for split in ("train", "val"):
+        X, U = data.split(split)
+        tail = X[:, 9:, :]
+        assert (tail <= pendulum.x_ub - 0.25 + 1e-6).all() and (tail >= pendulum.x_lb + 0.25 - 1e-6).all()
+        assert (np.abs(U) <= 80 + 1e-6).all()
+        assert X.shape[1:] == (31, 4) and U.shape[1:] == (30, 1)
+    assert data.split("train")[0].shape[0] == 600 and data.split("val")[0].shape[0] == 200
+
+
+def test_sampling_scheme_fresh_and_continuation(small_dataset, pendulum):
+    data = load_dataset(small_dataset)
+    X = data.arrays["train_X"]
+    fresh = data.arrays["train_fresh"]
+    chain = data.arrays["train_chain"]
+    assert 0.03 < fresh.mean() < 0.25  # 10 % fresh draws (plus failures)
+    # a continuation starts from the previous solution's x_1 (within one chain)
+    cont = np.nonzero(~fresh[1:] & (chain[1:] == chain[:-1]))[0] + 1
+    assert len(cont) > 100
+    np.testing.assert_allclose(X[cont, 0], X[cont - 1, 1], atol=1e-12)
+    # fresh draws lie in the sampling box around the hanging position
+    lo, hi = pendulum.sample_center - pendulum.sample_halfwidth, pendulum.sample_center + pendulum.sample_halfwidth
+    x0 = X[fresh, 0]
+    assert ((x0 >= lo) & (x0 <= hi)).all()
+
+
+def test_same_seed_same_bytes_any_workers(tmp_path):
+    spec = DataSpec("pendulum", 8, 22, 0.25, 60, 20, 7)
+    a = generate(spec, tmp_path / "a.npz", workers=1, progress=False)
+    b = generate(spec, tmp_path / "b.npz", workers=2, progress=False)
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    assert a["content_hash"] == b["content_hash"]
+    c = generate(DataSpec("pendulum", 8, 22, 0.25, 60, 20, 8), tmp_path / "c.npz", workers=2, progress=False)
+    assert c["content_hash"] != a["content_hash"]
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    (dict(gamma=2.5), "--gamma 2.5"),
+    (dict(gamma=-1.0), "--gamma -1.0"),
+    (dict(samples=0), "--samples 0"),
+])
+def test_bad_specs(tmp_path, kwargs, fragment):
+    base = dict(problem="pendulum", horizon=8, tail=22, gamma=0.25, samples=10, val=5, seed=0)
+    base.update(kwargs)
+    with pytest.raises(NhError, match=fragment):
+        generate(DataSpec(**base), tmp_path / "x.npz", workers=1, progress=False)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_corrupt_data_file(tmp_path, small_dataset):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(small_dataset.read_bytes()[:1000])
+    with pytest.raises(NhError, match="not a readable"):
+        load_dataset(bad)

@@ -1,0 +1,114 @@
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from nhcodegen.errors import NetworkFileError
+from nhcodegen.network import MLP, load_network
+from nhcodegen.train import TrainSpec, fit
+
+
+def _random_mlp(n_in=4, n_out=88, hidden=(32, 32, 32), seed=0, kind="state"):
+    rng = np.random.default_rng(seed)
+    sizes = [n_in, *hidden, n_out]
+    W = [rng.normal(size=(b, a)) / np.sqrt(a) for a, b in zip(sizes[:-1], sizes[1:])]
+    b = [rng.normal(size=s) * 0.1 for s in sizes[1:]]
+    return MLP(W, b, rng.normal(size=n_in), rng.uniform(0.5, 2, n_in), rng.normal(size=n_out), rng.uniform(0.5, 2, n_out),
+               {"kind": kind, "activation": "tanh", "horizon": 8, "tail": 22})
+
+
+def test_casadi_rebuild_matches_torch_to_1e10():
+    """Train a tiny net with torch, then compare the torch module (float64) with the CasADi rebuild."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(256, 4))
+    y = np.concatenate([np.sin(x), np.cos(x[:, :2])], axis=1)
+    net = fit(x, y, TrainSpec("state", epochs=5, batch_size=64), seed=0)
+    layers = []
+    for j, (W, b) in enumerate(zip(net.weights, net.biases)):
+        lin = torch.nn.Linear(W.shape[1], W.shape[0]).double()
+        lin.weight.data = torch.tensor(W)
+        lin.bias.data = torch.tensor(b)
+        layers += [lin] + ([torch.nn.Tanh()] if j < len(net.weights) - 1 else [])
+    model = torch.nn.Sequential(*layers)
+    f = net.casadi_function()
+    pts = rng.normal(size=(100, 4)) * 3
+    with torch.no_grad():
+        ref = model(torch.tensor((pts - net.in_mean) / net.in_std)).numpy() * net.out_std + net.out_mean
+    got = np.array([np.asarray(f(p)).ravel() for p in pts])
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(net(pts), ref, rtol=0, atol=1e-10)
+
+
+def test_save_load_roundtrip_is_exact_and_deterministic(tmp_path):
+    net = _random_mlp()
+    a, b = net.save(tmp_path / "a.npz"), net.save(tmp_path / "b.npz")
+    assert a.read_bytes() == b.read_bytes()
+    loaded = load_network(a, kind="state", n_in=4, n_out=88)
+    x = np.random.default_rng(0).normal(size=(10, 4))
+    np.testing.assert_array_equal(loaded(x), net(x))
+    assert loaded.digest() == net.digest()
+
+
+def _rewrite(path, out, mutate):
+    with np.load(path, allow_pickle=False) as d:
+        arrays = {k: d[k] for k in d.files}
+    mutate(arrays)
+    np.savez(out, **arrays)
+    return out
+
+
+@pytest.mark.parametrize("case, fragment", [
+    ("truncated", "not a readable .npz network"),
+    ("garbage", "not a readable .npz network"),
+    ("missing", "does not exist"),
+    ("no_meta", "has no metadata"),
+    ("bad_json", "not valid JSON"),
+    ("wrong_format", "format"),
+    ("missing_layer", "array W3 is missing"),
+    ("nan", "contains NaN or Inf"),
+    ("bad_shape", "inconsistent shapes"),
+    ("tampered", "do not match the stored digest"),
+    ("wrong_kind", "is a 'state' network"),
+    ("wrong_outputs", "gives 88 outputs"),
+])
+def test_loading_errors_name_the_problem(tmp_path, case, fragment):
+    good = _random_mlp().save(tmp_path / "good.npz")
+    path = tmp_path / "bad.npz"
+    kwargs = {}
+    if case == "truncated":
+        path.write_bytes(good.read_bytes()[:500])
+    elif case == "garbage":
+        path.write_bytes(b"not a zip at all")
+    elif case == "missing":
+        path = tmp_path / "nope.npz"
+    elif case == "no_meta":
+        _rewrite(good, path, lambda a: a.pop("metadata"))
+    elif case == "bad_json":
+        _rewrite(good, path, lambda a: a.__setitem__("metadata", np.array("{oops")))
+    elif case == "wrong_format":
+        _rewrite(good, path, lambda a: a.__setitem__("metadata", np.array(json.dumps({"format": "other"}))))
+    elif case == "missing_layer":
+        _rewrite(good, path, lambda a: a.pop("W3"))
+    elif case == "nan":
+        _rewrite(good, path, lambda a: a["W1"].__setitem__((0, 0), np.nan))
+    elif case == "bad_shape":
+        _rewrite(good, path, lambda a: a.__setitem__("W1", np.zeros((5, 5))))
+    elif case == "tampered":
+        _rewrite(good, path, lambda a: a["W1"].__setitem__((0, 0), 1.2345))
+    elif case == "wrong_kind":
+        path, kwargs = good, {"kind": "cost"}
+    elif case == "wrong_outputs":
+        path, kwargs = good, {"n_out": 40}
+    with pytest.raises(NetworkFileError) as exc:
+        load_network(path, **kwargs)
+    assert fragment in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_files_are_plain_arrays_no_pickle(tmp_path):
+    path = _random_mlp().save(tmp_path / "n.npz")
+    with zipfile.ZipFile(path) as zf:
+        for name in zf.namelist():
+            header = zf.read(name)[:128]
+            assert b"'descr': '|O'" not in header  # no object arrays anywhere

@@ -1,0 +1,118 @@
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from nhcodegen.errors import ProblemError
+from nhcodegen.problem import Problem, load_problem
+from nhcodegen.problems.pendulum import problem as pendulum_problem
+
+
+def numpy_cartpole(x, F, M=1.0, m=0.1, l=0.8, g=9.81):
+    p, th, v, om = x
+    mu2 = M + m - m * np.cos(th) ** 2
+    return np.array([v, om, (-l * m * np.sin(th) * om**2 + F + g * m * np.cos(th) * np.sin(th)) / mu2,
+                     (-l * m * np.cos(th) * np.sin(th) * om**2 + F * np.cos(th) + (M + m) * g * np.sin(th)) / (l * mu2)])
+
+
+def numpy_rk4(x, F, ts=0.02, substeps=4):
+    h = ts / substeps
+    for _ in range(substeps):
+        k1 = numpy_cartpole(x, F)
+        k2 = numpy_cartpole(x + h / 2 * k1, F)
+        k3 = numpy_cartpole(x + h / 2 * k2, F)
+        k4 = numpy_cartpole(x + h * k3, F)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def test_pendulum_step_matches_independent_numpy_rk4(pendulum):
+    step = pendulum.step_function()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        x = rng.uniform(pendulum.x_lb / 2, pendulum.x_ub / 2)
+        F = rng.uniform(-80, 80)
+        np.testing.assert_allclose(np.asarray(step(x, F)).ravel(), numpy_rk4(x, F), rtol=1e-12, atol=1e-12)
+
+
+def test_pendulum_defaults(pendulum):
+    assert pendulum.nx == 4 and pendulum.nu == 1
+    assert pendulum.ts == 0.02 and pendulum.substeps == 4
+    np.testing.assert_array_equal(np.diag(pendulum.Q), [1, 1, 1e-5, 1e-5])
+    np.testing.assert_array_equal(pendulum.x_ub, [2, 6 * math.pi, 10, 10])
+    np.testing.assert_array_equal(pendulum.x_init, [0, math.pi, 0, 0])
+
+
+def _kwargs(**changes):
+    base = dict(name="toy", state_names=("a", "b"), input_names=("u",), dynamics=lambda x, u: ca.vertcat(x[1], u[0]),
+                ts=0.1, Q=[1, 1], R=[1], x_lb=[-1, -1], x_ub=[1, 1], u_lb=[-1], u_ub=[1], x_init=[0.5, 0])
+    base.update(changes)
+    return base
+
+
+@pytest.mark.parametrize("changes, field", [
+    (dict(Q=[1, 1, 1]), "problem.Q"),
+    (dict(Q=[1, -1]), "problem.Q"),
+    (dict(R=[-1e-3]), "problem.R"),
+    (dict(P=[[1, 2], [0, 1]]), "problem.P"),
+    (dict(x_lb=[2, -1]), "problem.x_lb"),
+    (dict(u_lb=[1], u_ub=[-1]), "problem.u_lb"),
+    (dict(dynamics=42), "problem.dynamics"),
+    (dict(dynamics=lambda x, u: ca.vertcat(x[0])), "problem.dynamics"),
+    (dict(x_init=[float("nan"), 0]), "problem.x_init"),
+    (dict(Q=[float("nan"), 1]), "problem.Q"),
+    (dict(ts=-0.1), "problem.ts"),
+    (dict(ts=float("nan")), "problem.ts"),
+    (dict(substeps=0), "problem.substeps"),
+    (dict(horizon=0), "problem.horizon"),
+    (dict(name="my model"), "problem.name"),
+    (dict(state_names=("a", "b-c")), "problem.state_names"),
+    (dict(state_names=("a", "a")), "problem.state_names"),
+    (dict(x_init=[0.5]), "problem.x_init"),
+    (dict(u_lb=[-math.inf]), "problem.u_lb"),
+    (dict(dynamics=lambda x, u: 1 / 0), "problem.dynamics"),
+])
+def test_invalid_definitions_name_the_field(changes, field):
+    with pytest.raises(ProblemError) as exc:
+        Problem(**_kwargs(**changes))
+    message = str(exc.value)
+    assert message.startswith(field), message
+    assert "\n" not in message
+
+
+def test_valid_toy_problem_and_digest():
+    a, b = Problem(**_kwargs()), Problem(**_kwargs())
+    assert a.digest() == b.digest()
+    assert a.digest() != Problem(**_kwargs(ts=0.2)).digest()
+
+
+def test_user_model_file_loads(tmp_path):
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "models" / "torque_pendulum.py"
+    prob = load_problem(str(example))
+    assert prob.name == "torque_pendulum" and prob.nx == 2
+
+
+@pytest.mark.parametrize("body, fragment", [
+    ("raise RuntimeError('boom')", "importing the model file raised RuntimeError: boom"),
+    ("x = 1", "must define a function problem()"),
+    ("def problem():\n    return 3", "returned int"),
+    ("def problem():\n    raise ValueError('bad')", "problem() raised ValueError: bad"),
+])
+def test_bad_model_files(tmp_path, body, fragment):
+    f = tmp_path / "model.py"
+    f.write_text(body + "\n")
+    with pytest.raises(ProblemError) as exc:
+        load_problem(str(f))
+    assert fragment in str(exc.value)
+
+
+def test_missing_model_file():
+    with pytest.raises(ProblemError, match="no such file"):
+        load_problem("/nonexistent/model.py")
+
+
+def test_builtin_is_same_as_module(pendulum):
+    assert pendulum_problem().digest() == pendulum.digest()
