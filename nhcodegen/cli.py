@@ -79,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="rebuild even if the input hash is unchanged")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
+    p = sub.add_parser("verify", help="check the compiled C controller against the pure-Python one", formatter_class=fmt)
+    p.add_argument("build", help="directory made by nhcodegen build")
+    p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
     p.add_argument("--data", required=True, help="data set written by nhcodegen datagen")
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
@@ -235,6 +240,15 @@ def cmd_build(args: argparse.Namespace) -> int:
         sizes = ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in result["artifacts"].items())
         print(f"built {ctrl} controller (horizon {horizon}, tail {tail}) in {args.output} in {result['seconds']:.1f} s: {sizes}")
     return 0
+
+
+@command("verify")
+def cmd_verify(args: argparse.Namespace) -> int:
+    from .verify import format_table, verify
+
+    result = verify(args.build, args.steps, progress=not args.json and sys.stderr.isatty())
+    print(json.dumps(result) if args.json else format_table(result))
+    return 0 if result["passed"] else 3
 
 
 @command("train")

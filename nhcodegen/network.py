@@ -60,9 +60,14 @@ class MLP:
                 z = np.tanh(z)
         return self.out_mean + self.out_std * z
 
-    def casadi_function(self, name: str = "tail_net") -> ca.Function:
-        """The same network as a CasADi SX function (no libtorch anywhere)."""
-        x = ca.SX.sym("x", self.n_in)
+    def casadi_function(self, name: str = "tail_net", symbolic=ca.MX) -> ca.Function:
+        """The same network as a CasADi function (no libtorch anywhere).
+
+        MX by default: the layers stay matrix-vector products, so the generated C of the
+        network and of its derivatives is loops over the weight matrices. The SX form
+        unrolls every multiply-add of the first and second derivatives: for the (8, 22)
+        state network 4.6 MB of C and ~100 s of gcc, against 0.75 MB and ~10 s."""
+        x = symbolic.sym("x", self.n_in)
         z = (x - ca.DM(self.in_mean)) / ca.DM(self.in_std)
         for j, (W, b) in enumerate(zip(self.weights, self.biases)):
             z = ca.mtimes(ca.DM(W), z) + ca.DM(b)

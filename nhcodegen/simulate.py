@@ -19,6 +19,10 @@ import numpy as np
 from .controllers import Controller
 from .problem import Problem
 
+# Violations below this are the solver's own tolerance (IPOPT relaxes bounds by
+# bound_relax_factor = 1e-8 relative), not a controller crossing a bound.
+BOUND_TOLERANCE = 1e-6
+
 
 @dataclasses.dataclass
 class ClosedLoop:
@@ -77,6 +81,8 @@ class ClosedLoop:
             "max_input_violation": float(self.input_violation.max(initial=0.0)),
             "max_state_violation": float(self.state_violation.max(initial=0.0)),
             "max_bound_violation": float(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0))),
+            "bound_tolerance": BOUND_TOLERANCE,
+            "bounds_respected": bool(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0)) <= BOUND_TOLERANCE),
             "final_state": self.states[-1].tolist(),
             "final_state_norm": float(np.linalg.norm(self.states[-1], np.inf)),
         }

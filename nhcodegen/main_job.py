@@ -1,0 +1,74 @@
+"""The README's main job: build the default controller, run it, compare, report.
+
+    ./run.sh            (set-up, then ``python -m nhcodegen.main_job``)
+
+Steps: build the default (8, 22) neural horizon controller (skipped when up to date),
+build and run the firmware example through the top-level CMake, run the closed loops
+(pure-Python baseline, pure-Python nh, C nh through cffi) and print a summary table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str) -> dict:
+    proc = subprocess.run([sys.executable, "-m", "nhcodegen.cli", *args, "--json"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.stderr.write(proc.stderr)
+        raise SystemExit(f"main job: nhcodegen {' '.join(args)} failed")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _firmware(build_dir: Path, out: Path) -> dict:
+    cmake_dir = out / "cmake"
+    subprocess.run(["cmake", "-S", str(REPO), "-B", str(cmake_dir), f"-DNHMPC_BUILD_DIR={build_dir.resolve()}",
+                    "-DCMAKE_BUILD_TYPE=Release"], check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(cmake_dir), "--parallel", "2"], check=True, capture_output=True)
+    proc = subprocess.run([str(cmake_dir / "examples" / "firmware" / "firmware_pendulum")], capture_output=True, text=True)
+    summary = dict(line[2:].split(" ", 1) for line in proc.stdout.splitlines() if line.startswith("# "))
+    return {"exit": proc.returncode, **{k: float(v) for k, v in summary.items()}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="run.sh", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-o", "--output", default=str(REPO / "out"), help="where builds and reports go")
+    args = parser.parse_args(argv)
+    out = Path(args.output)
+    build_dir = out / "nhmpc"
+    print(f"[1/4] nhcodegen build --horizon 8 --tail 22 -o {build_dir}", flush=True)
+    built = _cli("build", "--horizon", "8", "--tail", "22", "-o", str(build_dir))
+    print("      " + ("up to date" if built["skipped"] else f"built in {built['seconds']:.1f} s"), flush=True)
+    print("[2/4] firmware example (plain C, links libnhmpc.a -lipopt -lm)", flush=True)
+    fw = _firmware(build_dir, out)
+    print("[3/4] closed loops: baseline (Python), nh (Python), nh (C through cffi)", flush=True)
+    rows = [
+        ("baseline N=30", "python", _cli("simulate", "--controller", "baseline", "--horizon", "30")),
+        ("nh (8, 22)", "python", _cli("simulate", "--controller", "nh", "--horizon", "8", "--tail", "22")),
+        ("nh (8, 22)", "c/cffi", _cli("simulate", "--backend", "c", "--build", str(build_dir))),
+    ]
+    print("[4/4] summary\n", flush=True)
+    print(f"{'controller':<16}{'backend':<10}{'feasible':>9}{'cost J':>11}{'median ms':>11}{'p95 ms':>9}{'max ms':>9}{'iters':>7}")
+    for name, backend, s in rows:
+        ms = s["solve_ms"]
+        print(f"{name:<16}{backend:<10}{str(s['feasible']):>9}{s['cost']:>11.4f}{ms['median']:>11.3f}{ms['p95']:>9.3f}"
+              f"{ms['max']:>9.3f}{s['iterations']['total']:>7}")
+    print(f"{'nh (8, 22)':<16}{'firmware':<10}{str(fw.get('feasible') == 1.0):>9}{fw.get('cost', float('nan')):>11.4f}"
+          f"{'':>11}{'':>9}{fw.get('max_solve_ms', float('nan')):>9.3f}{'':>7}   (mean {fw.get('mean_solve_ms', float('nan')):.3f} ms)")
+    py, c = rows[1][2], rows[2][2]
+    rel = abs(c["cost"] - py["cost"]) / py["cost"]
+    print(f"\nC vs Python nh: |dJ|/J = {rel:.2e}; C median speed-up over Python baseline: "
+          f"{rows[0][2]['solve_ms']['median'] / c['solve_ms']['median']:.1f}x")
+    ok = all(s["feasible"] for _, _, s in rows) and fw["exit"] == 0 and rel < 1e-4
+    print("main job: " + ("OK" if ok else "FAILED"))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

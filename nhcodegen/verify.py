@@ -1,0 +1,182 @@
+"""``nhcodegen verify``: the compiled C controller against the pure-Python one.
+
+(a) Lockstep: at every state of the Python closed loop, one Python solve and one C solve
+    from that same state; each controller warm-starts from its own previous solution,
+    which is the same solution up to round-off, so both start from the same point.
+    Compared: status, iterations, u0, objective, predicted trajectory (incl. the tail).
+(b) End to end: the C closed loop on its own against the Python closed loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .bind import CController
+from .errors import NhError
+from .network import load_network
+from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .problem import load_problem
+from .simulate import run_closed_loop
+
+# Documented tolerances: a verify run fails when a measured difference exceeds one.
+TOLERANCES = {
+    "max_u0_diff": 1e-6,                  # N, at the same state
+    "max_objective_rel_diff": 1e-8,       # at the same state
+    "max_trajectory_diff": 1e-6,          # predicted states and inputs, scaled by max(1, |value|)
+    "max_state_diff_closed_loop": 1e-5,   # the two closed loops, states
+    "cost_rel_diff": 1e-4,                # closed-loop J
+    "min_iterations_equal_fraction": 0.95,  # IPOPT 3.11 (C) vs CasADi's IPOPT (Python) may differ by one now and then
+}
+
+
+def python_twin(build_dir: Path, manifest: dict[str, Any]):
+    """The pure-Python controller built from the same settings (and the same network)."""
+    from .controllers import PythonMPC
+
+    s = manifest["settings"]
+    problem = load_problem(s["problem"])
+    if problem.digest() != manifest["problem_digest"]:
+        raise NhError(f"{build_dir}: built from a different definition of problem {problem.name!r}; rebuild it")
+    kind = NETWORK_KIND.get(s["controller"])
+    network = None
+    if kind is not None:
+        from .models import default_model
+
+        network = load_network(s["model"] or default_model(problem, kind, s["horizon"], s["tail"]), kind=kind)
+        if network.digest() != manifest["network"]["digest"]:
+            raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
+    ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"]), network)
+    return problem, PythonMPC(ocp)
+
+
+@dataclasses.dataclass
+class Lockstep:
+    states: np.ndarray
+    c_time: np.ndarray
+    py_time: np.ndarray
+    c_iter: np.ndarray
+    py_iter: np.ndarray
+    same_status: np.ndarray
+    u0_diff: np.ndarray
+    objective_rel_diff: np.ndarray
+    trajectory_diff: np.ndarray
+
+
+def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_first_on_odd: bool = True) -> Lockstep:
+    """Drive both controllers through the Python closed loop's states, interleaving them
+    (C first on even steps, Python first on odd ones) so machine noise hits both alike."""
+    plant = problem.step_function()
+    py.reset()
+    c.reset()
+    x = problem.x_init.copy()
+    rec: dict[str, list] = {k: [] for k in ("states", "c_time", "py_time", "c_iter", "py_iter", "same", "du", "dobj", "dtraj")}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc="verify lockstep", unit="step", leave=False)
+    for t in range(steps):
+        if c_first_on_odd and t % 2:
+            u_py, i_py = py(x)
+            u_c, i_c = c(x)
+        else:
+            u_c, i_c = c(x)
+            u_py, i_py = py(x)
+        rec["states"].append(x.copy())
+        rec["c_time"].append(i_c.solve_time)
+        rec["py_time"].append(i_py.solve_time)
+        rec["c_iter"].append(i_c.iterations)
+        rec["py_iter"].append(i_py.iterations)
+        rec["same"].append(i_c.success == i_py.success)
+        rec["du"].append(float(np.max(np.abs(u_c - u_py))))
+        rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
+        pred_c = c.predicted()
+        if i_py.success and pred_c is not None:
+            xs_py = py.ocp.states(py.w_opt)
+            us_py = py.ocp.inputs(py.w_opt)
+            # scaled by max(1, |value|): an input on its bound (80 N) may differ by IPOPT's
+            # bound relaxation (1e-8 relative) between IPOPT versions
+            scaled = [np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))) for a, b in ((pred_c[0], xs_py), (pred_c[1], us_py))]
+            rec["dtraj"].append(float(max(scaled)))
+        else:
+            rec["dtraj"].append(0.0)
+        if bar:
+            bar.update()
+        if not i_py.success:
+            break
+        x = np.asarray(plant(x, u_py)).reshape(-1)
+    if bar:
+        bar.close()
+    return Lockstep(np.array(rec["states"]), np.array(rec["c_time"]), np.array(rec["py_time"]), np.array(rec["c_iter"]),
+                    np.array(rec["py_iter"]), np.array(rec["same"]), np.array(rec["du"]), np.array(rec["dobj"]),
+                    np.array(rec["dtraj"]))
+
+
+def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False) -> dict[str, Any]:
+    build_dir = Path(build_dir)
+    c = CController(build_dir)
+    try:
+        problem, py = python_twin(build_dir, c.manifest)
+        steps = problem.steps if steps is None else steps
+        if steps < 1:
+            raise NhError(f"--steps {steps}: must be a positive integer")
+        t0 = time.perf_counter()
+        ls = lockstep(problem, py, c, steps, progress)
+        loop_py = run_closed_loop(problem, py, steps=steps)
+        loop_c = run_closed_loop(problem, c, steps=steps)
+    finally:
+        c.close()
+    n = min(len(loop_py.states), len(loop_c.states))
+    state_diff = float(np.max(np.abs(loop_py.states[:n] - loop_c.states[:n])))
+    cost_rel = abs(loop_c.cost - loop_py.cost) / max(1e-12, abs(loop_py.cost))
+    result = {
+        "build": str(build_dir), "controller": c.name, "horizon": c.horizon, "tail": c.tail, "steps": len(ls.states),
+        "same_status_every_step": bool(ls.same_status.all()),
+        "max_u0_diff": float(ls.u0_diff.max()), "max_objective_rel_diff": float(ls.objective_rel_diff.max()),
+        "max_trajectory_diff": float(ls.trajectory_diff.max()),
+        "iterations_equal_fraction": float(np.mean(ls.c_iter == ls.py_iter)),
+        "max_state_diff_closed_loop": state_diff, "cost_c": loop_c.cost, "cost_python": loop_py.cost,
+        "cost_rel_diff": cost_rel, "feasible_c": loop_c.feasible, "feasible_python": loop_py.feasible,
+        "first_failure_step_c": loop_c.first_failure_step, "first_failure_step_python": loop_py.first_failure_step,
+        "tolerances": TOLERANCES, "seconds": time.perf_counter() - t0,
+    }
+    failures = [k for k in ("max_u0_diff", "max_objective_rel_diff", "max_trajectory_diff", "max_state_diff_closed_loop", "cost_rel_diff")
+                if not result[k] <= TOLERANCES[k]]
+    if result["iterations_equal_fraction"] < TOLERANCES["min_iterations_equal_fraction"]:
+        failures.append("iterations_equal_fraction")
+    if not result["same_status_every_step"]:
+        failures.append("same_status_every_step")
+    if loop_c.feasible != loop_py.feasible or loop_c.first_failure_step != loop_py.first_failure_step:
+        failures.append("feasibility")
+    result["failed_checks"] = failures
+    result["passed"] = not failures
+    return result
+
+
+def format_table(r: dict[str, Any]) -> str:
+    tol = r["tolerances"]
+    rows = [
+        ("status equal every step", str(r["same_status_every_step"]), "True"),
+        ("max |u0_C - u0_Py| [N]", f"{r['max_u0_diff']:.3e}", f"{tol['max_u0_diff']:.0e}"),
+        ("max objective rel. diff", f"{r['max_objective_rel_diff']:.3e}", f"{tol['max_objective_rel_diff']:.0e}"),
+        ("max predicted traj. diff (scaled)", f"{r['max_trajectory_diff']:.3e}", f"{tol['max_trajectory_diff']:.0e}"),
+        ("iterations equal (fraction)", f"{r['iterations_equal_fraction']:.3f}", f">= {tol['min_iterations_equal_fraction']}"),
+        ("closed loop max state diff", f"{r['max_state_diff_closed_loop']:.3e}", f"{tol['max_state_diff_closed_loop']:.0e}"),
+        ("closed loop J (C / Python)", f"{r['cost_c']:.6f} / {r['cost_python']:.6f}", ""),
+        ("closed loop J rel. diff", f"{r['cost_rel_diff']:.3e}", f"{tol['cost_rel_diff']:.0e}"),
+    ]
+    lines = [f"verify {r['build']}: {r['controller']} (horizon {r['horizon']}, tail {r['tail']}), {r['steps']} steps",
+             f"{'check':<32}{'measured':>26}{'tolerance':>12}"]
+    lines += [f"{a:<32}{b:>26}{c:>12}" for a, b, c in rows]
+    lines.append("PASSED" if r["passed"] else f"FAILED: {', '.join(r['failed_checks'])}")
+    return "\n".join(lines)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")

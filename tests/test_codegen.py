@@ -1,0 +1,183 @@
+"""Generated C: determinism, warning-free compilation, agreement with CasADi, the build."""
+
+import ctypes
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from nhcodegen import build as build_mod
+from nhcodegen import codegen
+from nhcodegen.errors import NhError
+from nhcodegen.network import MLP
+from nhcodegen.ocp import OCP, OCPSpec
+
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O1"]
+
+
+def random_state_net(nx=4, tail=22, seed=0):
+    rng = np.random.default_rng(seed)
+    sizes = [nx, 32, 32, 32, nx * tail]
+    W = [rng.normal(size=(b, a)) / np.sqrt(a) for a, b in zip(sizes[:-1], sizes[1:])]
+    b = [rng.normal(size=s) * 0.1 for s in sizes[1:]]
+    return MLP(W, b, np.zeros(nx), np.ones(nx), np.zeros(nx * tail), 0.5 * np.ones(nx * tail), {"kind": "state"})
+
+
+def generate(ocp, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    exported = codegen.export_functions(ocp, out)
+    codegen.render(codegen.render_context(ocp, exported, "0" * 64), out)
+
+
+@pytest.fixture(scope="module")
+def nh_ocp(pendulum):
+    return OCP(pendulum, OCPSpec("nh", 8, 22), random_state_net())
+
+
+@pytest.fixture(scope="module")
+def nh_sources(nh_ocp, tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen") / "nh"
+    generate(nh_ocp, out)
+    return out
+
+
+def test_same_inputs_same_bytes(nh_ocp, nh_sources, tmp_path):
+    generate(nh_ocp, tmp_path / "again")
+    files = sorted(p.name for p in nh_sources.iterdir())
+    assert "nhmpc_functions.c" in files and "nhmpc.c" in files and "nhmpc_cdef.h" in files
+    for name in files:
+        assert (nh_sources / name).read_bytes() == (tmp_path / "again" / name).read_bytes(), name
+
+
+def test_no_template_markers_and_no_timestamps(nh_sources):
+    for path in nh_sources.iterdir():
+        text = path.read_text()
+        assert "{{" not in text and "{%" not in text, path.name
+        assert not re.search(r"\b\d{4}-\d{2}-\d{2}\b|\b\d{2}:\d{2}:\d{2}\b", text), path.name
+
+
+@pytest.mark.parametrize("source", ["nhmpc.c", "nhmpc_functions.c", "nhmpc_runtime.c", "main_nhmpc.c"])
+def test_sources_compile_warning_free(nh_sources, source, tmp_path):
+    proc = subprocess.run(["gcc", *STRICT, "-I", str(nh_sources), "-I", "/usr/include/coin", "-c", str(nh_sources / source),
+                           "-o", str(tmp_path / "o.o")], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+def _call(lib, name, fn, inputs):
+    """Call a CasADi-generated C function through ctypes with CasADi's calling convention."""
+    dbl_p = ctypes.POINTER(ctypes.c_double)
+    args = (dbl_p * max(fn.sz_arg(), 1))()
+    bufs = []
+    for i, v in enumerate(inputs):
+        arr = np.ascontiguousarray(np.asarray(v, dtype=float).ravel())
+        bufs.append(arr)
+        args[i] = arr.ctypes.data_as(dbl_p)
+    res = (dbl_p * max(fn.sz_res(), 1))()
+    outs = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+    for i, o in enumerate(outs):
+        res[i] = o.ctypes.data_as(dbl_p)
+    iw = (ctypes.c_int * max(fn.sz_iw(), 1))()
+    w = (ctypes.c_double * max(fn.sz_w(), 1))()
+    assert getattr(lib, name)(args, res, iw, w, 0) == 0
+    return outs
+
+
+def test_every_generated_function_matches_casadi(nh_ocp, nh_sources, tmp_path):
+    so = tmp_path / "functions.so"
+    subprocess.run(["gcc", "-O2", "-shared", "-fPIC", str(nh_sources / "nhmpc_functions.c"), "-o", str(so), "-lm"], check=True)
+    lib = ctypes.CDLL(str(so))
+    fns = codegen.generated_functions(nh_ocp)
+    assert set(fns) == {"nhmpc_nlp_f", "nhmpc_nlp_g", "nhmpc_nlp_grad_f", "nhmpc_nlp_jac_g", "nhmpc_nlp_hess_l",
+                        "nhmpc_step", "nhmpc_tail_states"}
+    rng = np.random.default_rng(42)
+    for name, fn in fns.items():
+        for _ in range(5):
+            inputs = [rng.uniform(-2, 2, fn.sparsity_in(i).nnz()) for i in range(fn.n_in())]
+            got = _call(lib, name, fn, inputs)
+            ref = fn.call([np.asarray(v) for v in inputs])
+            for g, r in zip(got, ref):
+                r = np.asarray(r.nonzeros() if hasattr(r, "nonzeros") else r).ravel()
+                scale = np.maximum(np.abs(r), 1.0)
+                assert np.max(np.abs(g - r) / scale) < 1e-12, name
+
+
+def test_hessian_passed_as_lower_triangle(nh_ocp):
+    fns = codegen.generated_functions(nh_ocp)
+    sp = fns["nhmpc_nlp_hess_l"].sparsity_out(0)
+    assert sp.is_triu()
+    # IPOPT's (iRow, jCol) = CasADi's (col, row): every entry on or below the diagonal
+    assert all(c <= r for r, c in zip(sp.get_col(), sp.row()))
+
+
+def test_emitters():
+    assert codegen.c_double(1) == "1.0"
+    assert codegen.c_double(float("inf")) == "1e+20" and codegen.c_double(-float("inf")) == "-1e+20"
+    assert float(codegen.c_double(0.1)) == 0.1
+    assert codegen.c_int_array([1, 2]) == "{\n    1, 2\n}"
+
+
+# ---- the real build (CMake), with the shipped network -------------------------------
+def test_build_produces_the_files(nh_build):
+    for name in ("libnhmpc.a", "nhmpc.h", "nhmpc_cdef.h", "manifest.json", "main_nhmpc.c", "CMakeLists.txt",
+                 "nhmpc_functions.c", "main_nhmpc"):
+        assert (nh_build / name).is_file(), name
+    man = json.loads((nh_build / "manifest.json").read_text())
+    assert man["settings"]["controller"] == "nh" and man["ocp"]["horizon"] == 8 and man["ocp"]["tail"] == 22
+    assert len(man["input_hash"]) == 64 and man["network"]["digest"] and man["generator_version"]
+    for name, digest in man["files"].items():
+        import hashlib
+
+        assert hashlib.sha256((nh_build / name).read_bytes()).hexdigest() == digest, name
+    header = (nh_build / "nhmpc.h").read_text()
+    assert "#define NHMPC_TAIL 22" in header and "#define NHMPC_M 8" in header
+
+
+def test_unchanged_input_skips_and_force_rebuilds_identically(nh_build):
+    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", nh_build, "--json", check=True)
+    assert json.loads(proc.stdout)["skipped"] is True
+    before = {p.name: p.read_bytes() for p in nh_build.iterdir() if p.suffix in (".c", ".h", ".txt") or p.name == "manifest.json"}
+    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", nh_build, "--force", "--json", check=True)
+    assert json.loads(proc.stdout)["skipped"] is False
+    for name, data in before.items():
+        if name == "manifest.json":
+            continue
+        assert (nh_build / name).read_bytes() == data, name
+
+
+def test_failed_build_leaves_nothing(tmp_path, monkeypatch):
+    def broken(*a, **k):
+        raise NhError("C build failed (simulated)")
+
+    monkeypatch.setattr(build_mod, "cmake_build", broken)
+    settings = codegen.BuildSettings("short", 8, 0, "pendulum", None)
+    with pytest.raises(NhError, match="simulated"):
+        build_mod.build(settings, tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_output(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    proc = run_cli("build", "--controller", "short", "-o", blocker / "sub")
+    assert proc.returncode == 1 and "cannot create the output directory" in proc.stderr
+
+
+def test_firmware_example_and_ctest(nh_build, tmp_path):
+    """The top-level CMake builds the runtime, the generated controller and the firmware example; ctest runs them."""
+    bdir = tmp_path / "cmake"
+    subprocess.run(["cmake", "-S", str(REPO), "-B", str(bdir), f"-DNHMPC_BUILD_DIR={nh_build}"], check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(bdir), "--parallel", "2"], check=True, capture_output=True)
+    proc = subprocess.run(["ctest", "--test-dir", str(bdir), "--output-on-failure"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout
+    assert "100% tests passed" in proc.stdout
+    out = subprocess.run([str(bdir / "examples" / "firmware" / "firmware_pendulum")], capture_output=True, text=True, check=True).stdout
+    summary = dict(line[2:].split(" ", 1) for line in out.splitlines() if line.startswith("# "))
+    assert summary["feasible"] == "1" and int(summary["steps_taken"]) == 250
+    assert float(summary["final_state_inf_norm"]) < 0.01
+    # the same network in the pure-Python nh controller
+    py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
+    assert abs(float(summary["cost"]) - py["cost"]) / py["cost"] < 0.005
