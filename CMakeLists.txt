@@ -2,7 +2,7 @@
 # (NHMPC_BUILD_DIR, made by `nhcodegen build`) and the examples linked against it.
 #   cmake -S . -B build/cmake -DNHMPC_BUILD_DIR=build/nhmpc && cmake --build build/cmake && ctest --test-dir build/cmake
 cmake_minimum_required(VERSION 3.13)
-project(nhcodegen C)
+project(nhcodegen C CXX)
 enable_testing()
 
 set(NHMPC_C_FLAGS -O2 -Wall -Wextra -Werror -pedantic)

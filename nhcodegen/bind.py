@@ -51,7 +51,7 @@ def compile_module(build_dir: str | Path):
         ffi = cffi.FFI()
         ffi.cdef((build_dir / "nhmpc_cdef.h").read_text())
         ffi.set_source(name, '#include "nhmpc.h"', include_dirs=[str(build_dir), "/usr/include/coin"],
-                       extra_objects=[str(build_dir / "libnhmpc.a")], libraries=["ipopt", "m"])
+                       extra_objects=[str(build_dir / "libnhmpc.a")], libraries=["ipopt", "stdc++", "m"])
         work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
         try:
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))

@@ -39,7 +39,8 @@ TEMPLATE_MAP = {
     "CMakeLists.txt.j2": "CMakeLists.txt",
     "main_nhmpc.c.j2": "main_nhmpc.c",
 }
-RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c")
+RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
+CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 
 def templates_dir() -> Path:
@@ -140,7 +141,7 @@ def _environment() -> jinja2.Environment:
 
 
 def ipopt_option_rows(options: dict[str, Any]) -> list[tuple[str, str, str]]:
-    rows = [("print_level", "int", "0"), ("sb", "str", '"yes"')]
+    rows = []  # print_level 0 and sb are set by the adapter before IPOPT initialises
     for name, value in sorted(options.items()):
         if isinstance(value, bool) or isinstance(value, str):
             rows.append((name, "str", json.dumps(value if isinstance(value, str) else ("yes" if value else "no"))))
@@ -167,7 +168,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "sz_arg": exported["sz_arg"], "sz_res": exported["sz_res"], "sz_iw": exported["sz_iw"], "sz_w": exported["sz_w"],
         **{k: exported[k] for k in ("step_sz_arg", "step_sz_res", "step_sz_iw", "step_sz_w")},
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
-        "x0_bound_tol": c_double(X0_BOUND_TOL),
+        "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
     }
 
 
@@ -213,7 +214,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
     blob = {
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
-        "ipopt_options": ocp.ipopt_options, "target": settings.target, "c_flags": C_FLAGS,
+        "ipopt_options": ocp.ipopt_options, "target": settings.target, "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
     }
@@ -233,6 +234,6 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "train_command": network.metadata.get("train_command"),
                                                  "data_hash": network.metadata.get("data_hash")},
-        "c_flags": list(C_FLAGS),
+        "c_flags": list(C_FLAGS), "cxx_flags": list(CXX_FLAGS),
         "files": {f: hashlib.sha256((out_dir / f).read_bytes()).hexdigest() for f in sorted(files)},
     }

@@ -1,0 +1,213 @@
+// nhcodegen runtime: C interface over IPOPT's IpoptApplication (see nhmpc_ipopt.h).
+// No exception crosses the C boundary: every entry point catches and maps to a status.
+#include "nhmpc_ipopt.h"
+
+// IPOPT 3.11's installed headers expect the configure results of its own build
+// (IpSmartPtr.hpp: "don't have header file for stddef" otherwise); 3.14 ignores these.
+#ifndef HAVE_CSTDDEF
+#define HAVE_CSTDDEF
+#endif
+#ifndef HAVE_CMATH
+#define HAVE_CMATH
+#endif
+
+#include <cmath>
+#include <cstring>
+#include <new>
+
+#include "IpIpoptApplication.hpp"
+#include "IpTNLP.hpp"
+
+namespace {
+
+using Ipopt::Index;
+using Ipopt::Number;
+
+class CallbackTNLP : public Ipopt::TNLP {
+public:
+    CallbackTNLP(const nhmpc_nlp &nlp, void *user) : nlp_(nlp), user_(user) {}
+
+    // in/out buffers of the current solve
+    double *x = nullptr, *mult_g = nullptr, *z_l = nullptr, *z_u = nullptr;
+    double objective = NAN;
+    int iterations = 0;
+
+    bool get_nlp_info(Index &n, Index &m, Index &nnz_jac_g, Index &nnz_h_lag, IndexStyleEnum &index_style) override {
+        n = nlp_.n;
+        m = nlp_.m;
+        nnz_jac_g = nlp_.nnz_jac;
+        nnz_h_lag = nlp_.nnz_hess;
+        index_style = C_STYLE;
+        return true;
+    }
+
+    bool get_bounds_info(Index n, Number *x_l, Number *x_u, Index m, Number *g_l, Number *g_u) override {
+        std::memcpy(x_l, nlp_.x_l, sizeof(double) * n);
+        std::memcpy(x_u, nlp_.x_u, sizeof(double) * n);
+        std::memcpy(g_l, nlp_.g_l, sizeof(double) * m);
+        std::memcpy(g_u, nlp_.g_u, sizeof(double) * m);
+        return true;
+    }
+
+    bool get_starting_point(Index n, bool init_x, Number *x0, bool init_z, Number *zl0, Number *zu0, Index m,
+                            bool init_lambda, Number *lambda0) override {
+        if (init_x) std::memcpy(x0, x, sizeof(double) * n);
+        if (init_z) {
+            std::memcpy(zl0, z_l, sizeof(double) * n);
+            std::memcpy(zu0, z_u, sizeof(double) * n);
+        }
+        if (init_lambda) std::memcpy(lambda0, mult_g, sizeof(double) * m);
+        return true;
+    }
+
+    bool eval_f(Index, const Number *xv, bool, Number &obj) override { return nlp_.eval_f(user_, xv, &obj) != 0; }
+
+    bool eval_grad_f(Index, const Number *xv, bool, Number *grad) override { return nlp_.eval_grad_f(user_, xv, grad) != 0; }
+
+    bool eval_g(Index, const Number *xv, bool, Index, Number *g) override { return nlp_.eval_g(user_, xv, g) != 0; }
+
+    bool eval_jac_g(Index, const Number *xv, bool, Index, Index nele, Index *iRow, Index *jCol, Number *values) override {
+        if (values == nullptr) {
+            for (Index k = 0; k < nele; ++k) {
+                iRow[k] = nlp_.jac_row[k];
+                jCol[k] = nlp_.jac_col[k];
+            }
+            return true;
+        }
+        return nlp_.eval_jac_g(user_, xv, values) != 0;
+    }
+
+    bool eval_h(Index, const Number *xv, bool, Number obj_factor, Index, const Number *lambda, bool, Index nele,
+                Index *iRow, Index *jCol, Number *values) override {
+        if (values == nullptr) {
+            for (Index k = 0; k < nele; ++k) {
+                iRow[k] = nlp_.hess_row[k];
+                jCol[k] = nlp_.hess_col[k];
+            }
+            return true;
+        }
+        return nlp_.eval_h(user_, xv, obj_factor, lambda, values) != 0;
+    }
+
+    bool intermediate_callback(Ipopt::AlgorithmMode, Index iter, Number, Number, Number, Number, Number, Number, Number,
+                               Number, Index, const Ipopt::IpoptData *, Ipopt::IpoptCalculatedQuantities *) override {
+        iterations = iter;
+        return true;
+    }
+
+    void finalize_solution(Ipopt::SolverReturn, Index n, const Number *xv, const Number *zl, const Number *zu, Index m,
+                           const Number *, const Number *lambda, Number obj_value, const Ipopt::IpoptData *,
+                           Ipopt::IpoptCalculatedQuantities *) override {
+        std::memcpy(x, xv, sizeof(double) * n);
+        std::memcpy(z_l, zl, sizeof(double) * n);
+        std::memcpy(z_u, zu, sizeof(double) * n);
+        std::memcpy(mult_g, lambda, sizeof(double) * m);
+        objective = obj_value;
+    }
+
+private:
+    nhmpc_nlp nlp_;
+    void *user_;
+};
+
+}  // namespace
+
+struct nhmpc_ipopt {
+    Ipopt::SmartPtr<Ipopt::IpoptApplication> app;
+    Ipopt::SmartPtr<CallbackTNLP> tnlp;
+    bool solved_once = false;
+};
+
+extern "C" {
+
+nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user) {
+    if (nlp == nullptr) return nullptr;
+    nhmpc_ipopt *s = nullptr;
+    try {
+        s = new nhmpc_ipopt;
+        s->app = new Ipopt::IpoptApplication();
+        s->tnlp = new CallbackTNLP(*nlp, user);
+        // silent by default: the console journal takes print_level when Initialize runs
+        s->app->Options()->SetIntegerValue("print_level", 0);
+        s->app->Options()->SetStringValue("sb", "yes");
+        if (s->app->Initialize("") != Ipopt::Solve_Succeeded) {
+            delete s;
+            return nullptr;
+        }
+        return s;
+    } catch (...) {
+        delete s;
+        return nullptr;
+    }
+}
+
+void nhmpc_ipopt_free(nhmpc_ipopt *s) {
+    try {
+        delete s;
+    } catch (...) {
+    }
+}
+
+int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
+    if (s == nullptr || name == nullptr) return 0;
+    try {
+        if (!s->app->Options()->SetIntegerValue(name, value)) return 0;
+        // the console journal reads print_level only in Initialize
+        if (std::strcmp(name, "print_level") == 0) return s->app->Initialize("") == Ipopt::Solve_Succeeded ? 1 : 0;
+        return 1;
+    } catch (...) {
+        return 0;
+    }
+}
+
+int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
+    if (s == nullptr || name == nullptr) return 0;
+    try {
+        return s->app->Options()->SetNumericValue(name, value) ? 1 : 0;
+    } catch (...) {
+        return 0;
+    }
+}
+
+int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
+    if (s == nullptr || name == nullptr || value == nullptr) return 0;
+    try {
+        return s->app->Options()->SetStringValue(name, value) ? 1 : 0;
+    } catch (...) {
+        return 0;
+    }
+}
+
+int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
+                      double *objective, int *iterations) {
+    *objective = NAN;
+    *iterations = 0;
+    if (s == nullptr) return Ipopt::Internal_Error;
+    CallbackTNLP &t = *s->tnlp;
+    t.x = x;
+    t.mult_g = mult_g;
+    t.z_l = z_l;
+    t.z_u = z_u;
+    t.objective = NAN;
+    t.iterations = 0;
+    Ipopt::ApplicationReturnStatus status;
+    try {
+        s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
+        if (!s->solved_once) {
+            status = s->app->OptimizeTNLP(s->tnlp);
+            // the sparsity never changes: later solves keep IPOPT's structures and MUMPS' analysis
+            s->solved_once = s->app->Options()->SetStringValue("warm_start_same_structure", "yes");
+        } else {
+            status = s->app->ReOptimizeTNLP(s->tnlp);
+        }
+    } catch (const std::bad_alloc &) {
+        status = Ipopt::Insufficient_Memory;
+    } catch (...) {
+        status = Ipopt::NonIpopt_Exception_Thrown;
+    }
+    *objective = t.objective;
+    *iterations = t.iterations;
+    return static_cast<int>(status);
+}
+
+}  // extern "C"

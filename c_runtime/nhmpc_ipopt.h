@@ -1,0 +1,49 @@
+/* nhcodegen runtime: a C interface over IPOPT's C++ IpoptApplication.
+ *
+ * Why not IPOPT's own C interface (IpStdCInterface.h)? Its IpoptSolve builds a new
+ * algorithm at every call: new linear-solver objects, a new symbolic factorization of
+ * the KKT matrix. This adapter keeps one IpoptApplication and one TNLP for the life of
+ * the controller; after the first solve it re-solves with ReOptimizeTNLP and
+ * warm_start_same_structure, so MUMPS keeps its analysis of the (unchanged) sparsity. */
+#ifndef NHMPC_IPOPT_H
+#define NHMPC_IPOPT_H
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* The NLP, as callbacks returning nonzero on success. Sparsity is 0-based triplets;
+ * the Hessian is the lower triangle. Bounds must stay valid for the adapter's life. */
+typedef struct {
+    int n, m, nnz_jac, nnz_hess;
+    const double *x_l, *x_u, *g_l, *g_u;
+    const int *jac_row, *jac_col, *hess_row, *hess_col;
+    int (*eval_f)(void *user, const double *x, double *obj);
+    int (*eval_grad_f)(void *user, const double *x, double *grad);
+    int (*eval_g)(void *user, const double *x, double *g);
+    int (*eval_jac_g)(void *user, const double *x, double *values);
+    int (*eval_h)(void *user, const double *x, double obj_factor, const double *lambda, double *values);
+} nhmpc_nlp;
+
+typedef struct nhmpc_ipopt nhmpc_ipopt;
+
+/* NULL on failure (out of memory, IPOPT could not initialise). */
+nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user);
+void nhmpc_ipopt_free(nhmpc_ipopt *solver);
+
+/* Set an IPOPT option; 1 if IPOPT accepted it, 0 otherwise. */
+int nhmpc_ipopt_set_int(nhmpc_ipopt *solver, const char *name, int value);
+int nhmpc_ipopt_set_num(nhmpc_ipopt *solver, const char *name, double value);
+int nhmpc_ipopt_set_str(nhmpc_ipopt *solver, const char *name, const char *value);
+
+/* Solve. x: start point in, solution out (n values). mult_g (m), z_l, z_u (n): read as
+ * the dual start when warm_duals is nonzero, written with the final duals. Returns
+ * IPOPT's ApplicationReturnStatus; *objective and *iterations are always written. */
+int nhmpc_ipopt_solve(nhmpc_ipopt *solver, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
+                      double *objective, int *iterations);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif
