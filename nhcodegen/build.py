@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import codegen
+from . import codegen, targets
 from .errors import NhError
 from .network import MLP, load_network
 from .ocp import NETWORK_KIND, OCP, OCPSpec
@@ -39,11 +39,15 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     return OCP(problem, OCPSpec(settings.controller, settings.horizon, settings.tail), network), network
 
 
-def _check_tools() -> None:
+def _check_tools(target: str = "native") -> list[str]:
+    """Check the tools a build for ``target`` needs; returns its extra CMake arguments."""
     if shutil.which("cmake") is None:
         raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
+    if target != "native":
+        return targets.cmake_args(target)  # the cross compiler and the target's IPOPT in its sysroot
     if not Path("/usr/include/coin/IpStdCInterface.h").is_file():
         raise NhError("IPOPT headers not found (/usr/include/coin/IpStdCInterface.h): apt-get install coinor-libipopt-dev")
+    return []
 
 
 def _run(cmd: list[str], cwd: Path, log: Path) -> None:
@@ -74,7 +78,7 @@ def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSetti
 def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool = False) -> dict[str, Any]:
     """Build a controller into ``out_dir``; returns a summary (``skipped`` when up to date)."""
     t0 = time.perf_counter()
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).absolute()  # CMake runs in other directories: no relative paths
     ocp, network = resolve(settings)
     digest = codegen.input_hash(ocp, settings, network)
     manifest_path = out_dir / "manifest.json"
@@ -85,7 +89,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             old = {}
         if old.get("input_hash") == digest:
             return {"output": str(out_dir), "skipped": True, "input_hash": digest, "seconds": time.perf_counter() - t0}
-    _check_tools()
+    cmake_extra = _check_tools(settings.target)
     if out_dir.exists() and not out_dir.is_dir():
         raise NhError(f"-o {out_dir}: exists and is not a directory")
     try:
@@ -99,12 +103,13 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         log = tmp / "build.log"
         build_dir = Path(tempfile.mkdtemp(prefix="nhmpc-cmake-"))
         try:
-            cmake_build(tmp, build_dir, log)
+            cmake_build(tmp, build_dir, log, extra=cmake_extra)
             for artifact in ARTIFACTS:
                 shutil.copy2(build_dir / artifact, tmp / artifact)
         finally:
             shutil.rmtree(build_dir, ignore_errors=True)
         man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
+        man["target"] = targets.describe(settings.target)
         (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
         # swap in the finished tree: the old one is removed only once the new one is in place

@@ -76,12 +76,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
     p.add_argument("-o", "--output", default="build/nhmpc", help="output directory")
+    from .targets import TARGETS
+
+    p.add_argument("--target", default="native", choices=tuple(TARGETS),
+                   help="machine to compile for; aarch64-linux-gnu cross-compiles for 64-bit ARM Linux (scripts/setup-aarch64.sh installs its tools)")
     p.add_argument("--force", action="store_true", help="rebuild even if the input hash is unchanged")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     p = sub.add_parser("verify", help="check the compiled C controller against the pure-Python one", formatter_class=fmt)
     p.add_argument("build", help="directory made by nhcodegen build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    p = sub.add_parser("report", help="timing, size and memory report of a built controller (Markdown, JSON, PNG)", formatter_class=fmt)
+    p.add_argument("build", help="directory made by nhcodegen build")
+    p.add_argument("-o", "--output", default=None, help="report directory (default: BUILD/report)")
+    p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    p = sub.add_parser("bench", help="performance figures: interleaved closed loops, datagen, training, build", formatter_class=fmt)
+    p.add_argument("--steps", type=int, default=250, help="closed-loop steps")
+    p.add_argument("--full", action="store_true", help="run datagen and training at the paper's sizes instead of projecting")
+    p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
@@ -230,7 +246,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .problem import load_problem
 
     ctrl, horizon, tail = resolve_controller(args, load_problem(args.problem))
-    settings = BuildSettings(ctrl, horizon, tail, args.problem, args.model)
+    settings = BuildSettings(ctrl, horizon, tail, args.problem, args.model, target=args.target)
     result = build(settings, args.output, force=args.force)
     if args.json:
         print(json.dumps(result))
@@ -249,6 +265,34 @@ def cmd_verify(args: argparse.Namespace) -> int:
     result = verify(args.build, args.steps, progress=not args.json and sys.stderr.isatty())
     print(json.dumps(result) if args.json else format_table(result))
     return 0 if result["passed"] else 3
+
+
+@command("report")
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import report
+
+    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(r))
+    else:
+        c, p = r["c_solve_ms"], r["python_solve_ms"]
+        out = Path(args.output) if args.output else Path(args.build) / "report"
+        print(f"report written to {out}: {', '.join(r['files'])}")
+        print(f"C median {c['median']:.3f} ms (p99 {c['p99']:.3f}, max {c['max']:.3f}); Python median {p['median']:.3f} ms; "
+              f"Python/C {r['speedup_python_over_c']['median_of_pairwise_ratios']:.1f}x; worst-step margin to Ts "
+              f"{r['deadline']['margin_at_max_ms']:.2f} ms")
+    return 0
+
+
+@command("bench")
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import bench, format_table
+
+    if args.steps < 1:
+        raise NhError(f"--steps {args.steps}: must be a positive integer")
+    r = bench(args.output, args.steps, args.full, progress=not args.json)
+    print(json.dumps(r) if args.json else format_table(r))
+    return 0
 
 
 @command("train")

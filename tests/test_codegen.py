@@ -159,6 +159,12 @@ def test_failed_build_leaves_nothing(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_relative_output_directory(tmp_path):
+    proc = run_cli("build", "--controller", "short", "-o", "rel/out", "--json", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "rel" / "out" / "libnhmpc.a").is_file()
+
+
 def test_unwritable_output(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")

@@ -1,0 +1,160 @@
+"""``nhcodegen bench``: the performance figures of issue 6 in one invocation.
+
+Closed loops of the compared controllers run interleaved step by step (each on its own
+plant), so machine noise hits all of them alike; every ratio is the median of per-step
+ratios over the steps both controllers ran. Offline figures (datagen, training, build)
+are measured by running the real code; at reduced sizes they are projected linearly to
+the paper's sizes and labelled as projections (``--full`` runs the paper sizes).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import machine
+from .bind import CController
+from .build import build
+from .codegen import BuildSettings
+from .controllers import PythonMPC
+from .ocp import OCP, OCPSpec
+from .problem import load_problem
+
+# Dual warm start with small pushes and a small initial barrier: about half the IPOPT
+# iterations of the primal warm start, same closed loop (J within 1e-8 on the swing-up).
+FAST_OPTIONS = {"warm_start": 1, "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                "warm_start_slack_bound_push": 1e-9, "mu_init": 1e-6}
+PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
+
+
+def _stats(ms: np.ndarray) -> dict[str, float]:
+    if ms.size == 0:
+        return {k: float("nan") for k in ("median", "p95", "p99", "max", "mean")}
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
+            "max": float(ms.max()), "mean": float(ms.mean())}
+
+
+def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, dict[str, Any]]:
+    """Closed loops stepped round-robin (rotating who goes first); per-step times kept."""
+    plant = problem.step_function()
+    names = list(controllers)
+    state = {n: problem.x_init.copy() for n in names}
+    times = {n: [] for n in names}
+    iters = {n: [] for n in names}
+    cost = {n: 0.0 for n in names}
+    alive = {n: True for n in names}
+    for c in controllers.values():
+        c.reset()
+    for t in range(steps):
+        order = names[t % len(names):] + names[:t % len(names)]
+        for n in order:
+            if not alive[n]:
+                continue
+            x = state[n]
+            u, info = controllers[n](x)
+            times[n].append(info.solve_time * 1e3)
+            iters[n].append(info.iterations)
+            if not info.success:
+                alive[n] = False
+                continue
+            cost[n] += problem.stage_cost(x, u)
+            state[n] = np.asarray(plant(x, u)).reshape(-1)
+    return {n: {"ms": np.array(times[n]), "iterations": int(np.sum(iters[n])), "cost": cost[n], "feasible": alive[n],
+                "steps": len(times[n])} for n in names}
+
+
+def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
+    k = min(len(slow), len(fast))
+    return float(np.median(slow[:k] / fast[:k])) if k else float("nan")
+
+
+def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True) -> dict[str, Any]:
+    out_dir = Path(out_dir)
+    problem = load_problem("pendulum")
+    say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)
+    result: dict[str, Any] = {"machine": machine.describe(), "steps": steps}
+
+    say("build from scratch: nh (8, 22)")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        build(BuildSettings("nh", 8, 22, "pendulum", None), Path(tmp) / "nh", force=True)
+        result["build_from_scratch_s"] = time.perf_counter() - t0
+    nh_dir, base_dir = out_dir / "nh_8_22", out_dir / "baseline_30"
+    build(BuildSettings("nh", 8, 22, "pendulum", None), nh_dir)
+    build(BuildSettings("baseline", 30, 0, "pendulum", None), base_dir)
+
+    say(f"closed loops, interleaved ({steps} steps)")
+    c_nh, c_nh_fast, c_base = CController(nh_dir), CController(nh_dir), CController(base_dir)
+    try:
+        for k, v in FAST_OPTIONS.items():
+            if c_nh_fast.set_option(k, v) != 0:
+                raise RuntimeError(f"option {k} rejected")
+        py_base = PythonMPC(OCP(problem, OCPSpec("baseline", 30)))
+        runs = interleaved(problem, {"c_nh": c_nh, "c_nh_fast": c_nh_fast, "c_baseline": c_base, "python_baseline": py_base}, steps)
+    finally:
+        for c in (c_nh, c_nh_fast, c_base):
+            c.close()
+    result["closed_loops"] = {n: {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"], "cost": r["cost"],
+                                  "feasible": r["feasible"], "steps": r["steps"]} for n, r in runs.items()}
+    result["fast_options"] = FAST_OPTIONS
+    result["ratios"] = {
+        "c_baseline_over_c_nh": _ratio(runs["c_baseline"]["ms"], runs["c_nh"]["ms"]),
+        "c_baseline_over_c_nh_fast": _ratio(runs["c_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
+        "python_baseline_over_c_nh": _ratio(runs["python_baseline"]["ms"], runs["c_nh"]["ms"]),
+        "python_baseline_over_c_nh_fast": _ratio(runs["python_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
+    }
+
+    say("datagen throughput")
+    from .dataset import DataSpec, generate
+
+    n_gen = PAPER_SAMPLES if full else 1000
+    with tempfile.TemporaryDirectory() as tmp:
+        val = n_gen // 6
+        t0 = time.perf_counter()
+        generate(DataSpec("pendulum", 8, 22, 0.25, n_gen - val, val, 0), Path(tmp) / "d.npz", progress=False)
+        gen_s = time.perf_counter() - t0
+        result["datagen"] = {"samples": n_gen, "seconds": gen_s, "samples_per_s": n_gen / gen_s,
+                             "paper_size_seconds": gen_s * PAPER_SAMPLES / n_gen, "projected": not full}
+
+        say("training throughput (one paper-size state network)")
+        from .dataset import load_dataset
+        from .train import TrainSpec, features_labels, fit
+
+        data = load_dataset(Path(tmp) / "d.npz")
+        x, y = features_labels(problem, data, "state", "train")
+        reps = -(-25000 // len(x))
+        x, y = np.tile(x, (reps, 1))[:25000], np.tile(y, (reps, 1))[:25000]  # paper-size batch workload
+        epochs = PAPER_EPOCHS if full else 50
+        t0 = time.perf_counter()
+        fit(x, y, TrainSpec("state", epochs=epochs), seed=0)
+        tr_s = time.perf_counter() - t0
+        result["training"] = {"samples": 25000, "epochs": epochs, "seconds": tr_s, "paper_size_seconds": tr_s * PAPER_EPOCHS / epochs,
+                              "projected": not full, "threads": 1}
+    return result
+
+
+def format_table(r: dict[str, Any]) -> str:
+    m = r["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores; IPOPT {m['ipopt']}; BLAS {m['blas']}", "",
+             f"{'closed loop (' + str(r['steps']) + ' steps)':<24}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}{'iters':>7}{'J':>11}  feasible"]
+    for name, c in r["closed_loops"].items():
+        s = c["solve_ms"]
+        lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
+    lines += ["", "ratios (median of per-step ratios, same run):"]
+    lines += [f"  {k:<34}{v:>7.2f}x" for k, v in r["ratios"].items()]
+    d, t = r["datagen"], r["training"]
+    lines += ["", f"datagen      {d['samples']} samples in {d['seconds']:.1f} s ({d['samples_per_s']:.1f}/s); "
+                  f"30 000 samples: {d['paper_size_seconds']:.0f} s{' (projected)' if d['projected'] else ''}",
+              f"training     {t['epochs']} epochs x 25 000 samples in {t['seconds']:.1f} s; 2 500 epochs: "
+              f"{t['paper_size_seconds']:.0f} s{' (projected)' if t['projected'] else ''}",
+              f"build        nh (8, 22) from scratch in {r['build_from_scratch_s']:.1f} s"]
+    return "\n".join(lines)
+
+
+def write(result: dict[str, Any], path: Path) -> None:
+    path.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")

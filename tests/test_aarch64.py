@@ -1,0 +1,84 @@
+"""The aarch64-linux-gnu target: cross-compiled controller, run under qemu-aarch64 with the arm64 sysroot.
+
+Needs Debian's gcc-aarch64-linux-gnu, qemu-user and the arm64 sysroot, which
+``scripts/setup-aarch64.sh`` installs (idempotent); without them the cross tests skip.
+"""
+
+import json
+import subprocess
+import time
+
+import pytest
+
+from conftest import run_cli
+from nhcodegen import targets
+from nhcodegen.errors import NhError
+
+TARGET = "aarch64-linux-gnu"
+STEPS = 80
+
+
+def summary(stdout: str) -> dict[str, str]:
+    return dict(line[2:].split(" ", 1) for line in stdout.splitlines() if line.startswith("# "))
+
+
+@pytest.fixture(scope="module")
+def cross_tools():
+    reason = targets.missing(TARGET, need_qemu=True)
+    if reason is not None:
+        pytest.skip(f"aarch64 cross toolchain/sysroot not installed ({reason}); install it with: bash scripts/setup-aarch64.sh")
+
+
+@pytest.fixture(scope="module")
+def builds(cross_tools, tmp_path_factory):
+    """The short M = 8 controller (quick to compile), once for arm64 and once for the host."""
+    root = tmp_path_factory.mktemp("aarch64")
+    out = {}
+    for target in (TARGET, "native"):
+        out[target] = root / target
+        run_cli("build", "--controller", "short", "--horizon", 8, "--target", target, "-o", out[target], "--json",
+                check=True, timeout=300)
+    return out
+
+
+def test_missing_sysroot_is_a_one_line_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("NHMPC_SYSROOT", str(tmp_path / "no-sysroot"))
+    proc = run_cli("build", "--controller", "short", "--horizon", 8, "--target", TARGET, "-o", tmp_path / "out")
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "run scripts/setup-aarch64.sh" in lines[0], proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_cross_build_is_aarch64_and_records_its_target(builds):
+    a64, native = builds[TARGET], builds["native"]
+    for name in ("libnhmpc.a", "main_nhmpc"):
+        assert targets.elf_machine(a64 / name) == targets.EM_AARCH64, name
+        assert targets.elf_machine(native / name) != targets.EM_AARCH64, name
+    assert (a64 / "main_nhmpc").read_bytes()[18:20] == (183).to_bytes(2, "little")  # e_machine, straight from the header
+    man = json.loads((a64 / "manifest.json").read_text())
+    assert man["settings"]["target"] == TARGET and man["target"]["name"] == TARGET
+    assert man["target"]["triple"] == TARGET and set(man["artifacts"]) == {"libnhmpc.a", "main_nhmpc"}
+    assert json.loads((native / "manifest.json").read_text())["target"]["name"] == "native"
+    assert man["input_hash"] != json.loads((native / "manifest.json").read_text())["input_hash"]
+    for name in ("libnhmpc.a", "main_nhmpc"):
+        sizes = targets.code_size(a64 / name)
+        assert set(sizes) == {"text", "data", "bss"} and sizes["text"] > 10_000, (name, sizes)
+
+
+def test_qemu_closed_loop_matches_native(builds):
+    t0 = time.perf_counter()
+    out = targets.run_under_qemu(builds[TARGET], [STEPS], timeout=120)
+    seconds = time.perf_counter() - t0
+    native = subprocess.run([str(builds["native"] / "main_nhmpc"), str(STEPS)], capture_output=True, text=True, timeout=60)
+    arm, host = summary(out), summary(native.stdout)
+    assert "cost" in arm and "cost" in host, out[-500:]
+    assert arm["steps_taken"] == host["steps_taken"] and arm["feasible"] == host["feasible"]
+    cost_arm, cost_host = float(arm["cost"]), float(host["cost"])
+    assert cost_host > 0 and abs(cost_arm - cost_host) / cost_host < 0.005, (cost_arm, cost_host)
+    print(f"aarch64 (qemu, {seconds:.1f} s) cost {cost_arm:.6f}, native cost {cost_host:.6f}")
+
+
+def test_run_under_qemu_refuses_a_native_build(builds):
+    with pytest.raises(NhError, match="not an AArch64 program"):
+        targets.run_under_qemu(builds["native"], [1])
