@@ -37,6 +37,10 @@ def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
     man = _read_manifest(build_dir)
+    target = (man.get("target") or {}).get("name", "native")
+    if target != "native":
+        raise NhError(f"--build {build_dir}: was cross-compiled for {target} and cannot load into this Python; "
+                      "run its main_nhmpc under qemu (python -m nhcodegen.targets run DIR) or report it with nhcodegen report --cross")
     for needed in ("libnhmpc.a", "nhmpc_cdef.h", "nhmpc.h"):
         if not (build_dir / needed).is_file():
             raise NhError(f"--build {build_dir}: {needed} is missing; rebuild with nhcodegen build --force")

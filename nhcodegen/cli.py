@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="timing, size and memory report of a built controller (Markdown, JSON, PNG)", formatter_class=fmt)
     p.add_argument("build", help="directory made by nhcodegen build")
     p.add_argument("-o", "--output", default=None, help="report directory (default: BUILD/report)")
+    p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu) of the same controller to run under qemu")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -271,7 +272,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import report
 
-    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty())
+    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty(), cross=args.cross)
     if args.json:
         print(json.dumps(r))
     else:

@@ -4,7 +4,8 @@
 
 Steps: build the default (8, 22) neural horizon controller (skipped when up to date),
 build and run the firmware example through the top-level CMake, run the closed loops
-(pure-Python baseline, pure-Python nh, C nh through cffi) and print a summary table.
+(pure-Python baseline, pure-Python nh, C nh through cffi), verify C against Python,
+write the timing report, and print a summary table.
 """
 
 from __future__ import annotations
@@ -42,18 +43,23 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.output)
     build_dir = out / "nhmpc"
-    print(f"[1/4] nhcodegen build --horizon 8 --tail 22 -o {build_dir}", flush=True)
+    print(f"[1/6] nhcodegen build --horizon 8 --tail 22 -o {build_dir}", flush=True)
     built = _cli("build", "--horizon", "8", "--tail", "22", "-o", str(build_dir))
     print("      " + ("up to date" if built["skipped"] else f"built in {built['seconds']:.1f} s"), flush=True)
-    print("[2/4] firmware example (plain C, links libnhmpc.a -lipopt -lm)", flush=True)
+    print("[2/6] firmware example (plain C, links libnhmpc.a -lipopt -lstdc++ -lm)", flush=True)
     fw = _firmware(build_dir, out)
-    print("[3/4] closed loops: baseline (Python), nh (Python), nh (C through cffi)", flush=True)
+    print("[3/6] closed loops: baseline (Python), nh (Python), nh (C through cffi)", flush=True)
     rows = [
         ("baseline N=30", "python", _cli("simulate", "--controller", "baseline", "--horizon", "30")),
         ("nh (8, 22)", "python", _cli("simulate", "--controller", "nh", "--horizon", "8", "--tail", "22")),
         ("nh (8, 22)", "c/cffi", _cli("simulate", "--backend", "c", "--build", str(build_dir))),
     ]
-    print("[4/4] summary\n", flush=True)
+    print(f"[4/6] nhcodegen verify {build_dir}", flush=True)
+    ver = _cli("verify", str(build_dir))
+    report_dir = out / "report"
+    print(f"[5/6] nhcodegen report {build_dir} -o {report_dir}", flush=True)
+    rep = _cli("report", str(build_dir), "-o", str(report_dir))
+    print("[6/6] summary\n", flush=True)
     print(f"{'controller':<16}{'backend':<10}{'feasible':>9}{'cost J':>11}{'median ms':>11}{'p95 ms':>9}{'max ms':>9}{'iters':>7}")
     for name, backend, s in rows:
         ms = s["solve_ms"]
@@ -65,7 +71,13 @@ def main(argv: list[str] | None = None) -> int:
     rel = abs(c["cost"] - py["cost"]) / py["cost"]
     print(f"\nC vs Python nh: |dJ|/J = {rel:.2e}; C median speed-up over Python baseline: "
           f"{rows[0][2]['solve_ms']['median'] / c['solve_ms']['median']:.1f}x")
-    ok = all(s["feasible"] for _, _, s in rows) and fw["exit"] == 0 and rel < 1e-4
+    print(f"verify: {'passed' if ver['passed'] else 'FAILED ' + ', '.join(ver['failed_checks'])} "
+          f"(max |du0| {ver['max_u0_diff']:.1e} N, objective rel. {ver['max_objective_rel_diff']:.1e}, "
+          f"iterations equal {100 * ver['iterations_equal_fraction']:.0f} %)")
+    c_ms = rep["c_solve_ms"]
+    print(f"report: {report_dir}/report.md  (C median {c_ms['median']:.2f} ms, p99 {c_ms['p99']:.2f}, max {c_ms['max']:.2f}; "
+          f"Python/C {rep['speedup_python_over_c']['median_of_pairwise_ratios']:.1f}x; Ts {rep['deadline']['ts_ms']:g} ms)")
+    ok = all(s["feasible"] for _, _, s in rows) and fw["exit"] == 0 and rel < 1e-4 and ver["passed"]
     print("main job: " + ("OK" if ok else "FAILED"))
     return 0 if ok else 1
 

@@ -64,6 +64,30 @@ def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
             "note": "whole process running main_nhmpc: IPOPT/MUMPS allocate per solve; the controller handle is allocated once"}
 
 
+def _summary_lines(stdout: str) -> dict[str, str]:
+    return dict(line[2:].split(" ", 1) for line in stdout.splitlines() if line.startswith("# ") and " " in line[2:])
+
+
+def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, Any]:
+    """Run a cross build's main_nhmpc under qemu beside the native one: same closed loop?"""
+    from . import targets
+
+    native = _summary_lines(subprocess.run([str(native_dir / "main_nhmpc"), str(steps)], capture_output=True, text=True).stdout)
+    t0 = __import__("time").perf_counter()
+    emulated = _summary_lines(targets.run_under_qemu(cross_dir, [str(steps)]))
+    seconds = __import__("time").perf_counter() - t0
+    cost_n, cost_e = float(native["cost"]), float(emulated["cost"])
+    return {"build": str(cross_dir), "target": "aarch64-linux-gnu", "steps": steps,
+            "cost_native": cost_n, "cost_qemu": cost_e, "cost_rel_diff": abs(cost_e - cost_n) / max(1e-12, abs(cost_n)),
+            "feasible_native": native["feasible"] == "1", "feasible_qemu": emulated["feasible"] == "1",
+            "final_state_qemu": [float(v) for v in emulated["final_state"].split()],
+            "qemu_wall_s": seconds, "qemu_mean_solve_ms": float(emulated["mean_solve_ms"]),
+            "sizes": {"libnhmpc_a_bytes": (cross_dir / "libnhmpc.a").stat().st_size,
+                      "libnhmpc_a": targets.code_size(cross_dir / "libnhmpc.a"),
+                      "main_nhmpc": targets.code_size(cross_dir / "main_nhmpc")},
+            "note": "times under qemu user-mode emulation on this x86 machine are not target timings"}
+
+
 def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, title: str) -> list[str]:
     import matplotlib
 
@@ -98,7 +122,7 @@ def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, tit
 
 
 def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int | None = None,
-           progress: bool = False) -> dict[str, Any]:
+           progress: bool = False, cross: str | Path | None = None) -> dict[str, Any]:
     build_dir = Path(build_dir)
     out_dir = Path(out_dir) if out_dir else build_dir / "report"
     try:
@@ -130,6 +154,8 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
         "timing_note": "C times are measured inside nhmpc_solve (wall clock); Python times around casadi's nlpsol call. "
                        "The two controllers run interleaved in one process; ratios are per step.",
     }
+    if cross is not None:
+        result["cross"] = cross_section(build_dir, Path(cross), result["steps"])
     result["plots"] = _plots(out_dir, c_ms, py_ms, ts_ms, f"{result['controller']} ({result['horizon']}, {result['tail']})")
     write_text_atomic(out_dir / "report.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
     write_text_atomic(out_dir / "report.md", markdown(result))
@@ -170,6 +196,16 @@ def markdown(r: dict[str, Any]) -> str:
                   f"peak stack {mem['peak_stack_bytes']} B. {mem['note']}.", ""]
     else:
         lines += [f"Memory: not measured ({mem.get('reason')}).", ""]
+    x = r.get("cross")
+    if x:
+        s = x["sizes"]
+        lines += [f"## {x['target']} (cross build {x['build']})", "",
+                  f"main_nhmpc under qemu-aarch64, {x['steps']} steps: J = {x['cost_qemu']:.10f} against {x['cost_native']:.10f} "
+                  f"natively (relative difference {x['cost_rel_diff']:.1e}); feasible {x['feasible_qemu']}.", "",
+                  "| aarch64 size | text | data | bss |", "|---|---|---|---|",
+                  f"| libnhmpc.a ({s['libnhmpc_a_bytes']} bytes) | {s['libnhmpc_a']['text']} | {s['libnhmpc_a']['data']} | {s['libnhmpc_a']['bss']} |",
+                  f"| main_nhmpc | {s['main_nhmpc']['text']} | {s['main_nhmpc']['data']} | {s['main_nhmpc']['bss']} |", "",
+                  f"Under emulation the run took {x['qemu_wall_s']:.1f} s ({x['qemu_mean_solve_ms']:.1f} ms per solve): {x['note']}.", ""]
     lines += [f"Machine: {m['cpu']}, {m['cores']} cores, {m['os']}; compiler {m['compiler']}; IPOPT {m['ipopt']}; BLAS {m['blas']}.",
               f"C flags: `{' '.join(r['c_flags'] or [])}`; C++ flags: `{' '.join(r['cxx_flags'] or [])}`.", "",
               r["timing_note"], "", "![solve time](solve_time_series.png)", "", "![histogram](solve_time_histogram.png)", ""]

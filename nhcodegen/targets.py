@@ -20,7 +20,6 @@ from typing import Any
 
 from .errors import NhError
 
-REPO = Path(__file__).resolve().parents[1]
 SETUP_HINT = "run scripts/setup-aarch64.sh"
 
 
@@ -62,8 +61,13 @@ def sysroot() -> Path:
 
 
 def toolchain_file(name: str) -> Path | None:
+    """The toolchain file, shipped with the package (cmake/ installs as nhcodegen.cmake)."""
+    from importlib import resources
+
     target = get(name)
-    return None if target.toolchain is None else REPO / target.toolchain
+    if target.toolchain is None:
+        return None
+    return Path(str(resources.files("nhcodegen.cmake"))) / Path(target.toolchain).name
 
 
 def qemu() -> str | None:
