@@ -82,3 +82,20 @@ def test_qemu_closed_loop_matches_native(builds):
 def test_run_under_qemu_refuses_a_native_build(builds):
     with pytest.raises(NhError, match="not an AArch64 program"):
         targets.run_under_qemu(builds["native"], [1])
+
+
+def test_report_with_cross_build(builds, tmp_path):
+    native, cross = builds["native"], builds[TARGET]
+    proc = run_cli("report", native, "--cross", cross, "--steps", 80, "-o", tmp_path / "rep", "--json", check=True)
+    x = json.loads(proc.stdout)["cross"]
+    assert x["cost_rel_diff"] < 0.005 and x["feasible_qemu"] == x["feasible_native"]
+    assert x["sizes"]["main_nhmpc"]["text"] > 0 and x["sizes"]["libnhmpc_a_bytes"] > 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "aarch64-linux-gnu" in md and "not target timings" in md
+
+
+def test_bind_refuses_cross_build(builds):
+    from nhcodegen.bind import CController
+
+    with pytest.raises(NhError, match="cross-compiled for aarch64-linux-gnu"):
+        CController(builds[TARGET])
