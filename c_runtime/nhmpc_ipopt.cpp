@@ -13,6 +13,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <mutex>
 #include <new>
 
 #include "IpIpoptApplication.hpp"
@@ -112,6 +113,11 @@ private:
 
 }  // namespace
 
+// Debian's MUMPS (sequential build) keeps global state and is not thread-safe: every
+// IPOPT solve in the process takes this lock, so handles used from several threads give
+// the same results as sequential use (serialised, not parallel).
+static std::mutex solve_lock;
+
 struct nhmpc_ipopt {
     Ipopt::SmartPtr<Ipopt::IpoptApplication> app;
     Ipopt::SmartPtr<CallbackTNLP> tnlp;
@@ -192,6 +198,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     t.iterations = 0;
     Ipopt::ApplicationReturnStatus status;
     try {
+        std::lock_guard<std::mutex> guard(solve_lock);
         s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
         if (!s->solved_once) {
             status = s->app->OptimizeTNLP(s->tnlp);

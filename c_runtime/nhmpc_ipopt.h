@@ -4,7 +4,10 @@
  * algorithm at every call: new linear-solver objects, a new symbolic factorization of
  * the KKT matrix. This adapter keeps one IpoptApplication and one TNLP for the life of
  * the controller; after the first solve it re-solves with ReOptimizeTNLP and
- * warm_start_same_structure, so MUMPS keeps its analysis of the (unchanged) sparsity. */
+ * warm_start_same_structure, so MUMPS keeps its analysis of the (unchanged) sparsity.
+ *
+ * Threads: solves are serialised process-wide by a lock (Debian's MUMPS is not
+ * thread-safe), so several handles may be used from several threads safely. */
 #ifndef NHMPC_IPOPT_H
 #define NHMPC_IPOPT_H
 

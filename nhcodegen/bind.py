@@ -12,6 +12,7 @@ import json
 import shutil
 import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,10 @@ from .controllers import SolveInfo
 from .errors import NhError
 
 SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
+# Every cffi module links its own copy of libnhmpc.a, so each has its own C-side solve
+# lock; MUMPS' global state is shared by all of them. One Python lock serialises the
+# solves of every controller loaded in this process (cffi releases the GIL meanwhile).
+_SOLVE_LOCK = threading.Lock()
 
 
 def _read_manifest(build_dir: Path) -> dict[str, Any]:
@@ -129,7 +134,8 @@ class CController:
         if x.shape != (self.nx,):
             raise NhError(f"state has {x.size} values, the controller needs {self.nx}")
         self.ffi.memmove(self._x, x.tobytes(), x.nbytes)
-        status = self.lib.nhmpc_solve(self.handle, self._x, self._u, self._info)
+        with _SOLVE_LOCK:
+            status = self.lib.nhmpc_solve(self.handle, self._x, self._u, self._info)
         u = np.frombuffer(self.ffi.buffer(self._u), dtype=float).copy()
         info = self._info
         return u, SolveInfo(success=status in SUCCESS, status=self.status_name(status), iterations=int(info.iterations),
