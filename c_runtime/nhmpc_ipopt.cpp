@@ -11,8 +11,10 @@
 #define HAVE_CMATH
 #endif
 
+#include <chrono>
 #include <cmath>
 #include <cstring>
+#include <ctime>
 #include <mutex>
 #include <new>
 
@@ -32,6 +34,25 @@ public:
     double *x = nullptr, *mult_g = nullptr, *z_l = nullptr, *z_u = nullptr;
     double objective = NAN;
     int iterations = 0;
+    // Time limits of one solve, enforced here: IPOPT 3.11 measures max_cpu_time from the
+    // creation of its data (not from each ReOptimizeTNLP) and has no max_wall_time.
+    double cpu_limit = 0.0, wall_limit = 0.0;  // seconds, 0 = none
+    std::clock_t cpu_start = 0;
+    std::chrono::steady_clock::time_point wall_start;
+    bool timed_out = false;
+
+    void start_clock() {
+        cpu_start = std::clock();
+        wall_start = std::chrono::steady_clock::now();
+        timed_out = false;
+    }
+
+    bool out_of_time() const {
+        if (cpu_limit > 0.0 && double(std::clock() - cpu_start) / CLOCKS_PER_SEC > cpu_limit) return true;
+        if (wall_limit > 0.0 && std::chrono::duration<double>(std::chrono::steady_clock::now() - wall_start).count() > wall_limit)
+            return true;
+        return false;
+    }
 
     bool get_nlp_info(Index &n, Index &m, Index &nnz_jac_g, Index &nnz_h_lag, IndexStyleEnum &index_style) override {
         n = nlp_.n;
@@ -93,6 +114,10 @@ public:
     bool intermediate_callback(Ipopt::AlgorithmMode, Index iter, Number, Number, Number, Number, Number, Number, Number,
                                Number, Index, const Ipopt::IpoptData *, Ipopt::IpoptCalculatedQuantities *) override {
         iterations = iter;
+        if (out_of_time()) {
+            timed_out = true;
+            return false;  // IPOPT stops at once (User_Requested_Stop); reported as a time-out
+        }
         return true;
     }
 
@@ -175,6 +200,12 @@ int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
     }
 }
 
+int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *s, int wall_clock, double seconds) {
+    if (s == nullptr || !(seconds >= 0.0) || !std::isfinite(seconds)) return 0;
+    (wall_clock ? s->tnlp->wall_limit : s->tnlp->cpu_limit) = seconds;
+    return 1;
+}
+
 int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
     if (s == nullptr || name == nullptr || value == nullptr) return 0;
     try {
@@ -196,6 +227,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     t.z_u = z_u;
     t.objective = NAN;
     t.iterations = 0;
+    t.start_clock();
     Ipopt::ApplicationReturnStatus status;
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
@@ -214,6 +246,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     }
     *objective = t.objective;
     *iterations = t.iterations;
+    if (t.timed_out) return Ipopt::Maximum_CpuTime_Exceeded;
     return static_cast<int>(status);
 }
 
