@@ -45,9 +45,11 @@ def _check_tools(target: str = "native") -> list[str]:
         raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
     if target != "native":
         return targets.cmake_args(target)  # the cross compiler and the target's IPOPT in its sysroot
-    if not Path("/usr/include/coin/IpStdCInterface.h").is_file():
-        raise NhError("IPOPT headers not found (/usr/include/coin/IpStdCInterface.h): apt-get install coinor-libipopt-dev")
-    return []
+    include = Path(os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin"))
+    if not (include / "IpIpoptApplication.hpp").is_file():
+        raise NhError(f"IPOPT headers not found in {include}: apt-get install coinor-libipopt-dev "
+                      "(or set NHMPC_IPOPT_INCLUDE_DIR to the directory of IpIpoptApplication.hpp)")
+    return [] if include == Path("/usr/include/coin") else [f"-DNHMPC_IPOPT_INCLUDE_DIR={include}"]
 
 
 def _run(cmd: list[str], cwd: Path, log: Path) -> None:

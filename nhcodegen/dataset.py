@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .errors import NhError
-from .files import arrays_digest, savez_deterministic
+from .files import arrays_digest, ensure_writable_dir, savez_deterministic
 from .problem import Problem, load_problem
 
 FORMAT = "nhcodegen-dataset"
@@ -113,6 +113,7 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
     """Run all chains, verify the tightening, and write the data set atomically."""
     problem = load_problem(spec.problem)
     spec.check(problem)
+    ensure_writable_dir(Path(out).parent, "-o")
     workers = workers or os.cpu_count() or 1
     root = np.random.SeedSequence(spec.seed)
     train_seq, val_seq = root.spawn(2)

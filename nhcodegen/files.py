@@ -23,6 +23,19 @@ from .errors import NhError
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
+def ensure_writable_dir(directory: Path, what: str) -> None:
+    """Fail before any work starts when outputs could not be written to ``directory``."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise NhError(f"{what} {directory}: a part of the path is a file, not a directory; choose another location") from None
+    except OSError as exc:
+        raise NhError(f"{what} {directory}: cannot create it ({exc.strerror}); choose a writable location") from None
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise NhError(f"{what} {directory}: not writable; choose a writable location")
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place on success only."""

@@ -25,7 +25,7 @@ import numpy as np
 
 from .dataset import Dataset, load_dataset
 from .errors import NhError
-from .files import write_text_atomic
+from .files import ensure_writable_dir, write_text_atomic
 from .network import MLP
 from .problem import Problem, load_problem
 
@@ -194,6 +194,7 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     if problem.digest() != data.meta.get("problem_digest"):
         raise NhError(f"data file {data_path}: was generated for a different definition of problem {problem.name!r}; regenerate it")
     out_dir = Path(out_dir)
+    ensure_writable_dir(out_dir, "-o")
     workers = min(seeds, workers or os.cpu_count() or 1)
     import multiprocessing as mp
 

@@ -1,0 +1,128 @@
+"""Table-driven: bad input to the CLI gives one line naming the problem, a non-zero exit,
+no traceback, and no partial output."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from nhcodegen.errors import NhError
+
+SHIPPED = REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz"
+
+
+def _files(tmp_path):
+    (tmp_path / "truncated.npz").write_bytes(SHIPPED.read_bytes()[:4000])
+    (tmp_path / "garbage.npz").write_bytes(b"\x00" * 100)
+    (tmp_path / "raises.py").write_text("raise RuntimeError('model exploded')\n")
+    (tmp_path / "bad_names.py").write_text(
+        "import casadi as ca\nfrom nhcodegen import Problem\n"
+        "def problem():\n    return Problem(name='toy', state_names=('x-1', 'v'), input_names=('u',),\n"
+        "        dynamics=lambda x, u: ca.vertcat(x[1], u[0]), ts=0.1, Q=[1, 1], R=[1], x_lb=[-1, -1], x_ub=[1, 1],\n"
+        "        u_lb=[-1], u_ub=[1], x_init=[0, 0])\n")
+    (tmp_path / "bad_dims.py").write_text(
+        "import casadi as ca\nfrom nhcodegen import Problem\n"
+        "def problem():\n    return Problem(name='toy', state_names=('x', 'v'), input_names=('u',),\n"
+        "        dynamics=lambda x, u: ca.vertcat(x[1], u[0], x[0]), ts=0.1, Q=[1, 1], R=[1], x_lb=[-1, -1], x_ub=[1, 1],\n"
+        "        u_lb=[-1], u_ub=[1], x_init=[0, 0])\n")
+    (tmp_path / "notadir").write_text("x")
+    (tmp_path / "nomanifest").mkdir()
+    (tmp_path / "badmanifest").mkdir()
+    (tmp_path / "badmanifest" / "manifest.json").write_text("{broken")
+    (tmp_path / "data.npz").write_bytes(b"PK\x03\x04 not really")
+
+
+CASES = [
+    # (id, argv, fragment of the one-line message, path that must not exist afterwards)
+    ("corrupt network", ["simulate", "--controller", "nh", "--model", "{t}/garbage.npz"], "not a readable .npz network", None),
+    ("truncated network", ["build", "--model", "{t}/truncated.npz", "-o", "{t}/out1"], "not a readable .npz network", "{t}/out1"),
+    ("missing network", ["build", "--model", "{t}/nope.npz", "-o", "{t}/out2"], "does not exist", "{t}/out2"),
+    ("network/horizon mismatch", ["build", "--horizon", "8", "--tail", "20", "-o", "{t}/out3"], "no shipped state network", "{t}/out3"),
+    ("tail longer than the network", ["simulate", "--controller", "nh", "--tail", "30", "--model", str(SHIPPED)], "maps 4 -> 88", None),
+    ("horizon 0", ["simulate", "--horizon", "0"], "--horizon 0", None),
+    ("negative horizon", ["build", "--controller", "short", "--horizon", "-4", "-o", "{t}/out4"], "--horizon -4", "{t}/out4"),
+    ("negative tail", ["simulate", "--controller", "nh", "--tail", "-1"], "--tail -1", None),
+    ("tail on baseline", ["build", "--controller", "baseline", "--tail", "3", "-o", "{t}/out5"], "--tail 3", "{t}/out5"),
+    ("gamma larger than a bound", ["datagen", "--gamma", "2.5", "--samples", "10", "--val", "2", "-o", "{t}/d1.npz"], "--gamma 2.5", "{t}/d1.npz"),
+    ("negative gamma", ["datagen", "--gamma", "-0.1", "--samples", "10", "--val", "2", "-o", "{t}/d2.npz"], "--gamma -0.1", "{t}/d2.npz"),
+    ("zero samples", ["datagen", "--samples", "0", "-o", "{t}/d3.npz"], "--samples 0", "{t}/d3.npz"),
+    ("model file that raises", ["simulate", "--problem", "{t}/raises.py"], "RuntimeError: model exploded", None),
+    ("non-identifier state name", ["build", "--problem", "{t}/bad_names.py", "--controller", "short", "-o", "{t}/out6"],
+     "'x-1' is not a valid identifier", "{t}/out6"),
+    ("wrong dynamics dimension", ["simulate", "--problem", "{t}/bad_dims.py"], "must return 2 derivatives", None),
+    ("missing model file", ["simulate", "--problem", "{t}/absent.py"], "no such file", None),
+    ("unwritable output", ["build", "--controller", "short", "-o", "{t}/notadir/sub"], "cannot create the output directory", None),
+    ("output is a file", ["build", "--controller", "short", "-o", "{t}/notadir"], "exists and is not a directory", None),
+    ("data output in a file", ["datagen", "--samples", "5", "--val", "1", "-o", "{t}/notadir/d.npz"], "is a file, not a directory", None),
+    ("corrupt data file", ["train", "--data", "{t}/data.npz", "-o", "{t}/models"], "not a readable nhcodegen data set", "{t}/models"),
+    ("missing data file", ["train", "--data", "{t}/none.npz", "-o", "{t}/models2"], "does not exist", "{t}/models2"),
+    ("build dir without manifest", ["verify", "{t}/nomanifest"], "no manifest.json", None),
+    ("corrupt manifest", ["simulate", "--backend", "c", "--build", "{t}/badmanifest"], "manifest.json is corrupt", None),
+    ("c backend without build", ["simulate", "--backend", "c"], "--build DIR", None),
+    ("bad hidden layers", ["train", "--data", "{t}/data.npz", "--hidden", "32,,32"], "--hidden", None),
+    ("zero steps", ["simulate", "--steps", "0"], "--steps 0", None),
+    ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
+]
+
+
+@pytest.mark.parametrize("case, argv, fragment, absent", CASES, ids=[c[0] for c in CASES])
+def test_bad_cli_input(tmp_path, case, argv, fragment, absent):
+    _files(tmp_path)
+    env = {"NHMPC_IPOPT_INCLUDE_DIR": str(tmp_path / "no-ipopt")} if case == "missing IPOPT" else None
+    args = [a.format(t=tmp_path) for a in argv]
+    if env:
+        os.environ.update(env)
+    try:
+        proc = run_cli(*args)
+    finally:
+        for k in env or {}:
+            os.environ.pop(k)
+    assert proc.returncode != 0, proc.stdout
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert fragment in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+    if absent:
+        assert not Path(absent.format(t=tmp_path)).exists()
+    # nothing half-written beside the outputs (temporary files are dot-prefixed)
+    assert not [p for p in tmp_path.rglob(".*") if p.is_file() or p.is_dir()], list(tmp_path.rglob(".*"))
+
+
+def test_at_least_twenty_cases():
+    assert len(CASES) >= 20
+
+
+def test_disk_full_leaves_no_partial_file(tmp_path, monkeypatch):
+    """Simulated ENOSPC while a network is written: a one-line NhError, no file, no temp file."""
+    import errno
+    import zipfile
+
+    from nhcodegen.network import load_network
+
+    net = load_network(SHIPPED)
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(zipfile.ZipFile, "writestr", full)
+    with pytest.raises(NhError) as exc:
+        net.save(tmp_path / "net.npz")
+    assert "No space left on device" in str(exc.value) and "\n" not in str(exc.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_disk_full_during_datagen_write(tmp_path, monkeypatch):
+    import errno
+
+    from nhcodegen import files
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(files.np.lib.format, "write_array", full)
+    with pytest.raises(NhError, match="No space left"):
+        files.savez_deterministic(tmp_path / "d.npz", {"a": np.zeros(3)})
+    assert list(tmp_path.iterdir()) == []
