@@ -101,6 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
+    p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility and bound satisfaction", formatter_class=fmt)
+    p.add_argument("--controllers", default="nh,baseline", help="comma-separated controllers (pendulum defaults: nh (8, 22), baseline N = 30)")
+    p.add_argument("--backend", default="c", choices=("python", "c"), help="controller backend")
+    p.add_argument("--starts", type=int, default=100, help="random initial states")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial states")
+    p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default: the problem's)")
+    p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds")
+    p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
+
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
     p.add_argument("--data", required=True, help="data set written by nhcodegen datagen")
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
@@ -112,6 +121,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (cosine decay to 1e-5)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", default="models", help="output directory")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    p = sub.add_parser("reproduce", help="run the paper's whole study (Tables II-III, Figs. 2-4) and write a report", formatter_class=fmt)
+    p.add_argument("-o", "--output", default="report", help="report directory (report.md, report.json, PNGs; cache/ inside)")
+    p.add_argument("--quick", action="store_true", help="the same pipeline at small sizes (minutes): 600 + 200 samples, 2 seeds keep 1, 100 epochs, N in {20, 27, 30}")
+    p.add_argument("--workers", type=int, default=None, help="parallel local processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the tasks on the Dask distributed scheduler at ADDRESS (tcp://host:port); its workers must see -o at the same path")
+    p.add_argument("--reuse", action="append", default=None, metavar="DIR",
+                   help="directory searched for identical prior work (data set with the same settings; networks trained on the same data "
+                        "with the same settings); repeatable (default: data and models)")
+    p.add_argument("--no-reuse", action="store_true", help="do not look for prior work outside the report's cache")
+    p.add_argument("--phases", default="all", help="comma-separated subset of data,train,build,closed,sweep (what they need is added)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     return parser
 
@@ -296,6 +318,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+@command("robustness")
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from .robustness import build_controllers, format_table, run
+
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    allowed = ("baseline", "short", "nh", "nh-nobounds", "cost")
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise NhError(f"--controllers {args.controllers!r}: choose from {', '.join(allowed)}")
+    if args.starts < 1:
+        raise NhError(f"--starts {args.starts}: must be a positive integer")
+    problem, ctrls = build_controllers(names, args.backend, Path(args.output))
+    r = run(problem, ctrls, args.starts, args.seed, args.steps, progress=not args.json)
+    for c in ctrls.values():
+        getattr(c, "close", lambda: None)()
+    print(json.dumps(r) if args.json else format_table(r))
+    return 0
+
+
 @command("train")
 def cmd_train(args: argparse.Namespace) -> int:
     from .train import TrainSpec, train
@@ -326,6 +367,23 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"Assumption 1 (max infinity-norm error < gamma = {g}) on the validation split: "
               + ", ".join(f"seed {r['seed']}: {'holds' if r['assumption1_holds_on_val'] else 'violated'}" for r in report["seeds"] if r["kept"]))
     print(f"best: {report['best']}")
+    return 0
+
+
+@command("reproduce")
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce
+
+    reuse = [] if args.no_reuse else args.reuse
+    rep = reproduce(args.output, quick=args.quick, workers=args.workers, scheduler=args.scheduler, reuse=reuse,
+                    phases=args.phases, progress=not args.json, command=_fmt_command(args.argv))
+    if args.json:
+        print(json.dumps(rep))
+        return 0
+    out = Path(args.output)
+    print(f"report written to {out / 'report.md'} ({rep['mode']} run, {rep['seconds']:.0f} s): report.json, {', '.join(rep['figures'])}")
+    for line in rep["discussion"]:
+        print(f"- {line}")
     return 0
 
 
