@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +22,7 @@ import numpy as np
 
 from .errors import NhError
 from .files import arrays_digest, ensure_writable_dir, savez_deterministic
+from .parallel import map_with_progress
 from .problem import Problem, load_problem
 
 FORMAT = "nhcodegen-dataset"
@@ -125,11 +125,6 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         for i, (size, child) in enumerate(zip(sizes, seq.spawn(len(sizes)))):
             jobs.append((split, (size, child, len(jobs))))
     t0 = time.perf_counter()
-    results: list[dict[str, np.ndarray]] = []
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    queue = ctx.Manager().Queue() if progress else None
     total = spec.samples + spec.val
     bar = None
     if progress:
@@ -137,18 +132,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
 
         bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(spec, queue)) as pool:
-            futures = [pool.submit(_run_chain, job) for _, job in jobs]
-            while True:
-                done = all(f.done() for f in futures)
-                if queue is not None:
-                    while not queue.empty():
-                        bar.update(queue.get())
-                if done:
-                    break
-                time.sleep(0.1)
-            results = [f.result() for f in futures]
+        results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, initializer=_worker_init,
+                                    initargs=(spec,), on_message=bar.update if bar else None)
     finally:
         if bar:
             bar.close()

@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +24,7 @@ import numpy as np
 from .dataset import Dataset, load_dataset
 from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
+from .parallel import map_with_progress
 from .network import MLP
 from .problem import Problem, load_problem
 
@@ -196,10 +195,6 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     out_dir = Path(out_dir)
     ensure_writable_dir(out_dir, "-o")
     workers = min(seeds, workers or os.cpu_count() or 1)
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    queue = ctx.Manager().Queue() if progress else None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -207,21 +202,16 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
         bar = tqdm(total=seeds * spec.epochs, desc=f"train {spec.kind}", unit="epoch", smoothing=0.05)
     t0 = time.perf_counter()
     losses: dict[int, float] = {}
+
+    def show(message: tuple[int, int, float]) -> None:
+        seed, epochs, loss = message
+        losses[seed] = loss
+        bar.update(epochs)
+        bar.set_postfix(loss=f"{min(losses.values()):.2e}")
+
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init, initargs=(str(data_path), queue)) as pool:
-            futures = [pool.submit(_train_seed, (spec, s)) for s in range(seeds)]
-            while True:
-                done = all(f.done() for f in futures)
-                if queue is not None:
-                    while not queue.empty():
-                        seed, n, loss = queue.get()
-                        losses[seed] = loss
-                        bar.update(n)
-                        bar.set_postfix(loss=f"{min(losses.values()):.2e}")
-                if done:
-                    break
-                time.sleep(0.2)
-            results = [f.result() for f in futures]
+        results = map_with_progress(_train_seed, [(spec, s) for s in range(seeds)], workers=workers, initializer=_init,
+                                    initargs=(str(data_path),), on_message=show if bar else None)
     finally:
         if bar:
             bar.close()
