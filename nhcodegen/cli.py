@@ -128,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the same pipeline at small sizes (minutes): 600 + 200 samples, 2 seeds keep 1, 100 epochs, N in {20, 27, 30}")
     p.add_argument("--workers", type=int, default=None, help="parallel local processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run the tasks on the Dask distributed scheduler at ADDRESS (tcp://host:port); its workers must see -o at the same path")
+                   help="run the tasks (training seeds, builds, closed loops, sweep points) on the Dask distributed scheduler at ADDRESS "
+                        "(tcp://host:port); its workers must see -o at the same path; data generation stays on local processes")
     p.add_argument("--reuse", action="append", default=None, metavar="DIR",
                    help="directory searched for identical prior work (data set with the same settings; networks trained on the same data "
                         "with the same settings); repeatable (default: data and models)")
