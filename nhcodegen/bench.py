@@ -73,7 +73,8 @@ def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
     return float(np.median(slow[:k] / fast[:k])) if k else float("nan")
 
 
-def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True) -> dict[str, Any]:
+def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True,
+          datagen_samples: int = 1000, train_epochs: int = 50) -> dict[str, Any]:
     out_dir = Path(out_dir)
     problem = load_problem("pendulum")
     say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)
@@ -112,7 +113,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     say("datagen throughput")
     from .dataset import DataSpec, generate
 
-    n_gen = PAPER_SAMPLES if full else 1000
+    n_gen = PAPER_SAMPLES if full else datagen_samples
     with tempfile.TemporaryDirectory() as tmp:
         val = n_gen // 6
         t0 = time.perf_counter()
@@ -129,7 +130,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         x, y = features_labels(problem, data, "state", "train")
         reps = -(-25000 // len(x))
         x, y = np.tile(x, (reps, 1))[:25000], np.tile(y, (reps, 1))[:25000]  # paper-size batch workload
-        epochs = PAPER_EPOCHS if full else 50
+        epochs = PAPER_EPOCHS if full else train_epochs
         t0 = time.perf_counter()
         fit(x, y, TrainSpec("state", epochs=epochs), seed=0)
         tr_s = time.perf_counter() - t0

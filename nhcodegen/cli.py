@@ -98,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance figures: interleaved closed loops, datagen, training, build", formatter_class=fmt)
     p.add_argument("--steps", type=int, default=250, help="closed-loop steps")
     p.add_argument("--full", action="store_true", help="run datagen and training at the paper's sizes instead of projecting")
+    p.add_argument("--datagen-samples", type=int, default=1000, help="samples of the datagen measurement (without --full)")
+    p.add_argument("--train-epochs", type=int, default=50, help="epochs of the training measurement (without --full)")
     p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -312,9 +314,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import bench, format_table
 
-    if args.steps < 1:
-        raise NhError(f"--steps {args.steps}: must be a positive integer")
-    r = bench(args.output, args.steps, args.full, progress=not args.json)
+    for name in ("steps", "datagen_samples", "train_epochs"):
+        if getattr(args, name) < 1 or (name == "datagen_samples" and args.datagen_samples < 6):
+            raise NhError(f"--{name.replace('_', '-')} {getattr(args, name)}: too small")
+    r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
+              train_epochs=args.train_epochs)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 
