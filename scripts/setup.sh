@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-DEBIAN_PACKAGES=(coinor-libipopt-dev cmake pkg-config gcc g++ make python3-venv)
+DEBIAN_PACKAGES=(coinor-libipopt-dev cmake pkg-config gcc g++ make python3-venv clang libclang-rt-14-dev valgrind)
 missing=()
 for pkg in "${DEBIAN_PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")

@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# Valgrind memcheck of a generated controller: compile tests/fuzz/leak_driver.c with the
+# build's sources (-O2 -g, as the generated CMake builds them, plus debug info) and run
+#
+#   valgrind --leak-check=full --errors-for-leak-kinds=definite,indirect --error-exitcode=9
+#            --suppressions=tests/fuzz/valgrind.supp leak_driver SOLVES CYCLES
+#
+#   tests/fuzz/run_valgrind.sh BUILD_DIR [SOLVES [CYCLES]]     (defaults 1000 100)
+#
+# Environment: VG_OUT (output directory, default BUILD_DIR/valgrind), CC/CXX (gcc/g++),
+# VG_TRACK_ORIGINS=yes (origins of uninitialised values; about twice as slow).
+# Cost: a solve takes ~50x longer under memcheck (~0.25 s for the short M = 8 controller).
+# Prints valgrind's leak summary as "definitely_lost BYTES BLOCKS", "indirectly_lost ...",
+# "possibly_lost ...", "still_reachable ...", "error_summary N", "suppressed N" and
+# exits with valgrind's status (9 on an error or a definite/indirect leak).
+set -uo pipefail
+
+if [ $# -lt 1 ]; then
+    echo "usage: $0 BUILD_DIR [SOLVES [CYCLES]]" >&2
+    exit 2
+fi
+HERE="$(cd "$(dirname "$0")" && pwd)"
+BUILD="$(cd "$1" && pwd)" || exit 2
+SOLVES="${2:-1000}"
+CYCLES="${3:-100}"
+OUT="${VG_OUT:-$BUILD/valgrind}"
+CC="${CC:-gcc}"
+CXX="${CXX:-g++}"
+mkdir -p "$OUT/obj" || exit 2
+OUT="$(cd "$OUT" && pwd)"
+[ -f "$BUILD/nhmpc.h" ] || { echo "run_valgrind: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
+command -v valgrind >/dev/null || { echo "run_valgrind: valgrind not found (apt-get install valgrind)" >&2; exit 2; }
+
+INC=(-I "$BUILD" -I /usr/include/coin)
+t0=$(date +%s)
+pids=()
+objs=()
+build_obj() { # compiler source object flags...
+    local cc="$1" src="$2" obj="$3"
+    shift 3
+    if [ ! -f "$obj" ] || [ "$src" -nt "$obj" ] || [ "$BUILD/nhmpc.h" -nt "$obj" ]; then
+        "$cc" "$@" -g -O2 "${INC[@]}" -c "$src" -o "$obj"
+    fi
+}
+for src in "$HERE/leak_driver.c" "$BUILD"/*.c "$BUILD"/*.cpp; do
+    [ -f "$src" ] || continue
+    base="$(basename "$src")"
+    [ "$base" = main_nhmpc.c ] && continue
+    obj="$OUT/obj/${base%.*}.o"
+    objs+=("$obj")
+    case "$base" in
+        *.cpp) build_obj "$CXX" "$src" "$obj" -std=c++11 & pids+=($!) ;;
+        *) build_obj "$CC" "$src" "$obj" -std=c99 & pids+=($!) ;;
+    esac
+    if [ ${#pids[@]} -ge 2 ]; then wait "${pids[0]}" || { echo "run_valgrind: compilation failed" >&2; exit 2; }; pids=("${pids[@]:1}"); fi
+done
+for p in "${pids[@]}"; do wait "$p" || { echo "run_valgrind: compilation failed" >&2; exit 2; }; done
+BIN="$OUT/leak_driver"
+rm -f "$BIN"
+"$CXX" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_valgrind: link failed" >&2; exit 2; }
+echo "run_valgrind: built $BIN in $(( $(date +%s) - t0 )) s"
+
+t0=$(date +%s)
+valgrind --tool=memcheck --leak-check=full --show-leak-kinds=definite,indirect,possible \
+    --errors-for-leak-kinds=definite,indirect --error-exitcode=9 --track-origins="${VG_TRACK_ORIGINS:-no}" \
+    --suppressions="$HERE/valgrind.supp" --gen-suppressions=all --log-file="$OUT/valgrind.log" \
+    "$BIN" "$SOLVES" "$CYCLES" >"$OUT/driver.log" 2>&1
+rc=$?
+echo "run_valgrind: ran $SOLVES solves + $CYCLES init/free cycles in $(( $(date +%s) - t0 )) s"
+cat "$OUT/driver.log"
+num() { tr -d ',' <<<"$1"; }
+leak() { # kind -> "BYTES BLOCKS" (0 0 when valgrind printed no such line: nothing of that kind)
+    local line
+    line=$(grep -E "^==[0-9]+== +$1: " "$OUT/valgrind.log" | tail -1)
+    if [ -z "$line" ]; then echo "0 0"; return; fi
+    sed -E 's/.*: +([0-9,]+) bytes in ([0-9,]+) blocks.*/\1 \2/' <<<"$line" | tr -d ','
+}
+echo "definitely_lost $(leak 'definitely lost')"
+echo "indirectly_lost $(leak 'indirectly lost')"
+echo "possibly_lost $(leak 'possibly lost')"
+echo "still_reachable $(leak 'still reachable')"
+echo "error_summary $(sed -nE 's/.*ERROR SUMMARY: ([0-9,]+) errors.*suppressed: ([0-9,]+).*/\1/p' "$OUT/valgrind.log" | tail -1 | tr -d ',')"
+echo "suppressed $(sed -nE 's/.*ERROR SUMMARY: .*suppressed: ([0-9,]+).*/\1/p' "$OUT/valgrind.log" | tail -1 | tr -d ',')"
+grep -E "^--[0-9]+-- +used_suppression" "$OUT/valgrind.log" | sed 's/^--[0-9]*-- *//' || true
+echo "valgrind_exit $rc"
+if [ "$rc" -ne 0 ]; then
+    echo "run_valgrind: valgrind reported errors or leaks (full log: $OUT/valgrind.log):" >&2
+    grep -E "^==[0-9]+== " "$OUT/valgrind.log" | head -80 >&2
+fi
+exit "$rc"

@@ -1,0 +1,92 @@
+"""Reliability of the generated C controller under hostile input (tests/fuzz/).
+
+(a) libFuzzer + ASan + UBSan over the public API (tests/fuzz/fuzz_nhmpc.c): the committed
+    regression corpus is replayed, then ~20 s of fuzzing; 0 crashes.
+(b) The firmware example's 250-step swing-up built with -fsanitize=address,undefined runs
+    clean (no ASan/UBSan/LSan report) and swings up (exit code 0).
+(c) valgrind memcheck over a reduced leak_driver run (200 solves, 20 init/free cycles):
+    0 bytes definitely and indirectly lost.
+
+The controller kind does not matter for (a) and (c): they use the fast short M = 8 build.
+(b) needs the swing-up, so it uses the default neural-horizon build (conftest nh_build).
+"""
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, run_cli
+
+FUZZ = REPO / "tests" / "fuzz"
+
+
+@pytest.fixture(scope="module")
+def short_build(tmp_path_factory):
+    """The short M = 8 controller (the cheapest build; the API is the same)."""
+    out = tmp_path_factory.mktemp("builds") / "short"
+    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
+    return out
+
+
+def _run(cmd, timeout, env=None):
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+    return proc, proc.stdout + proc.stderr
+
+
+def _figure(text, key):
+    """The value after 'key ' at the start of a line of a script's summary."""
+    m = re.search(rf"^{re.escape(key)} (\S+)", text, re.M)
+    assert m, f"no '{key}' line in:\n{text}"
+    return m.group(1)
+
+
+def _have_libfuzzer():
+    if shutil.which("clang") is None:
+        return False
+    proc = subprocess.run(["clang", "-print-file-name=libclang_rt.fuzzer-x86_64.a"], capture_output=True, text=True)
+    return proc.returncode == 0 and Path(proc.stdout.strip()).is_file()
+
+
+@pytest.mark.slow
+def test_fuzz_api_and_replay_corpus(short_build, tmp_path):
+    if not _have_libfuzzer():
+        pytest.skip("clang with libFuzzer not installed (scripts/setup.sh installs clang libclang-rt-14-dev)")
+    corpus = sorted(p for p in (FUZZ / "corpus").iterdir() if p.is_file())
+    assert 10 <= len(corpus) <= 60, "the regression corpus is a few dozen small files"
+    assert sum(p.stat().st_size for p in corpus) < 200_000
+    proc, out = _run(["bash", FUZZ / "run_fuzz.sh", short_build, 20, tmp_path / "corpus"], timeout=240,
+                     env={"FUZZ_OUT": str(tmp_path / "out")})
+    assert proc.returncode == 0, out
+    assert int(_figure(out, "replayed")) == len(corpus)
+    assert int(_figure(out, "crashes")) == 0, out
+    assert int(_figure(out, "executions")) > 0, out
+    assert not list((tmp_path / "out" / "artifacts").iterdir()), out
+
+
+@pytest.mark.slow
+def test_asan_ubsan_firmware_swing_up(nh_build, tmp_path):
+    proc, out = _run(["bash", FUZZ / "run_sanitizers.sh", nh_build], timeout=240,
+                     env={"SAN_OUT": str(tmp_path / "san")})
+    assert int(_figure(out, "sanitizer_reports")) == 0, out
+    assert int(_figure(out, "exit_code")) == 0, out
+    assert proc.returncode == 0, out
+    csv = (tmp_path / "san" / "firmware.csv").read_text()
+    assert "# feasible 1" in csv and "# steps_taken 250" in csv, csv[-600:]
+
+
+@pytest.mark.slow
+def test_valgrind_no_definite_or_indirect_leaks(short_build, tmp_path):
+    if shutil.which("valgrind") is None:
+        pytest.skip("valgrind not installed (scripts/setup.sh installs it)")
+    proc, out = _run(["bash", FUZZ / "run_valgrind.sh", short_build, 200, 20], timeout=300,
+                     env={"VG_OUT": str(tmp_path / "vg")})
+    assert proc.returncode == 0, out
+    assert _figure(out, "definitely_lost") == "0", out
+    assert _figure(out, "indirectly_lost") == "0", out
+    assert _figure(out, "error_summary") == "0", out
+    assert _figure(out, "violations") == "0", out
+    assert _figure(out, "solves") == "200" and _figure(out, "cycles") == "20", out
