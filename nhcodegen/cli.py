@@ -110,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the initial states")
     p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default: the problem's)")
     p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds")
+    p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit of the C controllers [s] (as firmware would set it)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
@@ -335,6 +336,10 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if args.starts < 1:
         raise NhError(f"--starts {args.starts}: must be a positive integer")
     problem, ctrls = build_controllers(names, args.backend, Path(args.output))
+    if args.max_wall_time is not None:
+        for c in ctrls.values():
+            if not hasattr(c, "set_option") or c.set_option("max_wall_time", args.max_wall_time) != 0:
+                raise NhError(f"--max-wall-time {args.max_wall_time}: needs --backend c and a positive value")
     r = run(problem, ctrls, args.starts, args.seed, args.steps, progress=not args.json)
     for c in ctrls.values():
         getattr(c, "close", lambda: None)()
