@@ -37,15 +37,7 @@ command -v "$CLANG" >/dev/null || { echo "run_fuzz: $CLANG not found (apt-get in
 
 # ---- compile (every object is rebuilt when its source is newer) -----------------------
 SAN=(-fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -g)
-INC=(-I "$BUILD" -I /usr/include/coin)
 BIN="$OUT/fuzz_nhmpc"
-compile() { # source object flags...
-    local src="$1" obj="$2"
-    shift 2
-    if [ ! -f "$obj" ] || [ "$src" -nt "$obj" ] || [ "$BUILD/nhmpc.h" -nt "$obj" ]; then
-        "$CLANG" "$@" "${SAN[@]}" "${INC[@]}" -c "$src" -o "$obj"
-    fi
-}
 now_ms() { echo $(( $(date +%s%N) / 1000000 )); }
 secs() { printf '%d.%01d' $(( $1 / 1000 )) $(( ($1 % 1000) / 100 )); }
 # the build's state and input boxes (manifest.json) for the harness' checks
@@ -61,33 +53,16 @@ with open(sys.argv[2], "w") as f:
         f.write(f"#define FUZZ_{k.upper()} {c(p[k])}\n")
 EOF
 if cmp -s "$BOX.new" "$BOX"; then rm -f "$BOX.new"; else mv "$BOX.new" "$BOX"; rm -f "$OUT/obj/fuzz_nhmpc.o"; fi
+FLAGS=("${SAN[@]}" -I "$BUILD" -I /usr/include/coin)
+OPT=-O1
+OPT_FUNCTIONS=-O0
+CC="$CLANG"
+CXX="$CLANGXX"
 t0=$(date +%s)
-pids=()
-objs=()
-compile "$HERE/fuzz_nhmpc.c" "$OUT/obj/fuzz_nhmpc.o" -O1 -std=c99 -D_POSIX_C_SOURCE=200809L -Wall -Wextra -include "$BOX" & pids+=($!)
-objs+=("$OUT/obj/fuzz_nhmpc.o")
-# every source of the controller in the build directory (the generated C, the runtime,
-# and C++ adapters if the build has any), not the prebuilt libnhmpc.a: the sanitizers
-# instrument our code
-for src in "$BUILD"/*.c "$BUILD"/*.cpp; do
-    [ -f "$src" ] || continue
-    base="$(basename "$src")"
-    [ "$base" = main_nhmpc.c ] && continue
-    obj="$OUT/obj/${base%.*}.o"
-    objs+=("$obj")
-    if [ "$base" = nhmpc_functions.c ]; then
-        # CasADi's generated functions are straight-line code: -O0 compiles ~8x faster
-        # (the sanitizers still instrument it) and costs ~15% of the execution speed
-        compile "$src" "$obj" -O0 -std=c99 & pids+=($!)
-    elif [ "${base##*.}" = cpp ]; then
-        CLANG="$CLANGXX" compile "$src" "$obj" -O1 -std=c++11 & pids+=($!)
-    else
-        compile "$src" "$obj" -O1 -std=c99 & pids+=($!)
-    fi
-    # two cores: at most two compilers at a time
-    if [ ${#pids[@]} -ge 2 ]; then wait "${pids[0]}" || { echo "run_fuzz: compilation failed" >&2; exit 2; }; pids=("${pids[@]:1}"); fi
-done
-for p in "${pids[@]}"; do wait "$p" || { echo "run_fuzz: compilation failed" >&2; exit 2; }; done
+# shellcheck source=compile_build.sh
+. "$HERE/compile_build.sh"
+compile_build "$HERE/fuzz_nhmpc.c" -D_POSIX_C_SOURCE=200809L -Wall -Wextra -include "$BOX" \
+    || { echo "run_fuzz: compilation failed" >&2; exit 2; }
 rm -f "$BIN"
 "$CLANGXX" "${SAN[@]}" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_fuzz: link failed" >&2; exit 2; }
 echo "run_fuzz: built $BIN in $(( $(date +%s) - t0 )) s"

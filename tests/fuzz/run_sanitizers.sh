@@ -29,32 +29,13 @@ OUT="$(cd "$OUT" && pwd)"
 [ -f "$BUILD/nhmpc.h" ] || { echo "run_sanitizers: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
 
 SAN=(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined -g)
-INC=(-I "$BUILD" -I /usr/include/coin)
+FLAGS=("${SAN[@]}" -I "$BUILD" -I /usr/include/coin)
+OPT=-O1
+OPT_FUNCTIONS=-O0
 t0=$(date +%s)
-pids=()
-objs=()
-build_obj() { # compiler source object flags...
-    local cc="$1" src="$2" obj="$3"
-    shift 3
-    if [ ! -f "$obj" ] || [ "$src" -nt "$obj" ] || [ "$BUILD/nhmpc.h" -nt "$obj" ]; then
-        "$cc" "$@" "${SAN[@]}" "${INC[@]}" -c "$src" -o "$obj"
-    fi
-}
-for src in "$REPO/examples/firmware/firmware_pendulum.c" "$BUILD"/*.c "$BUILD"/*.cpp; do
-    [ -f "$src" ] || continue
-    base="$(basename "$src")"
-    [ "$base" = main_nhmpc.c ] && continue
-    obj="$OUT/obj/${base%.*}.o"
-    objs+=("$obj")
-    case "$base" in
-        # CasADi's straight-line generated code: -O0 compiles several times faster, still instrumented
-        nhmpc_functions.c) build_obj "$CC" "$src" "$obj" -O0 -std=c99 & pids+=($!) ;;
-        *.cpp) build_obj "$CXX" "$src" "$obj" -O1 -std=c++11 & pids+=($!) ;;
-        *) build_obj "$CC" "$src" "$obj" -O1 -std=c99 & pids+=($!) ;;
-    esac
-    if [ ${#pids[@]} -ge 2 ]; then wait "${pids[0]}" || { echo "run_sanitizers: compilation failed" >&2; exit 2; }; pids=("${pids[@]:1}"); fi
-done
-for p in "${pids[@]}"; do wait "$p" || { echo "run_sanitizers: compilation failed" >&2; exit 2; }; done
+# shellcheck source=compile_build.sh
+. "$HERE/compile_build.sh"
+compile_build "$REPO/examples/firmware/firmware_pendulum.c" || { echo "run_sanitizers: compilation failed" >&2; exit 2; }
 BIN="$OUT/firmware_pendulum_asan"
 rm -f "$BIN"
 "$CXX" "${SAN[@]}" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_sanitizers: link failed" >&2; exit 2; }

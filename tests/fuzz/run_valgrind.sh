@@ -31,30 +31,13 @@ OUT="$(cd "$OUT" && pwd)"
 [ -f "$BUILD/nhmpc.h" ] || { echo "run_valgrind: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
 command -v valgrind >/dev/null || { echo "run_valgrind: valgrind not found (apt-get install valgrind)" >&2; exit 2; }
 
-INC=(-I "$BUILD" -I /usr/include/coin)
+FLAGS=(-g -I "$BUILD" -I /usr/include/coin)
+OPT=-O2
+OPT_FUNCTIONS=-O2
 t0=$(date +%s)
-pids=()
-objs=()
-build_obj() { # compiler source object flags...
-    local cc="$1" src="$2" obj="$3"
-    shift 3
-    if [ ! -f "$obj" ] || [ "$src" -nt "$obj" ] || [ "$BUILD/nhmpc.h" -nt "$obj" ]; then
-        "$cc" "$@" -g -O2 "${INC[@]}" -c "$src" -o "$obj"
-    fi
-}
-for src in "$HERE/leak_driver.c" "$BUILD"/*.c "$BUILD"/*.cpp; do
-    [ -f "$src" ] || continue
-    base="$(basename "$src")"
-    [ "$base" = main_nhmpc.c ] && continue
-    obj="$OUT/obj/${base%.*}.o"
-    objs+=("$obj")
-    case "$base" in
-        *.cpp) build_obj "$CXX" "$src" "$obj" -std=c++11 & pids+=($!) ;;
-        *) build_obj "$CC" "$src" "$obj" -std=c99 & pids+=($!) ;;
-    esac
-    if [ ${#pids[@]} -ge 2 ]; then wait "${pids[0]}" || { echo "run_valgrind: compilation failed" >&2; exit 2; }; pids=("${pids[@]:1}"); fi
-done
-for p in "${pids[@]}"; do wait "$p" || { echo "run_valgrind: compilation failed" >&2; exit 2; }; done
+# shellcheck source=compile_build.sh
+. "$HERE/compile_build.sh"
+compile_build "$HERE/leak_driver.c" || { echo "run_valgrind: compilation failed" >&2; exit 2; }
 BIN="$OUT/leak_driver"
 rm -f "$BIN"
 "$CXX" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_valgrind: link failed" >&2; exit 2; }

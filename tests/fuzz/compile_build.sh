@@ -1,0 +1,42 @@
+# Sourced by run_fuzz.sh, run_sanitizers.sh and run_valgrind.sh: compile the controller
+# sources of a build directory (the generated C, the runtime, the C++ IPOPT adapter; never
+# the prebuilt libnhmpc.a, so that sanitizers and valgrind see our code) plus the
+# caller's own driver, two compilers at a time. Objects are rebuilt when stale.
+#
+# The caller sets: BUILD, OUT (objects go to $OUT/obj), CC and CXX, the array FLAGS (flags
+# for every object: sanitizers, -g, includes), OPT (optimisation of our code) and
+# OPT_FUNCTIONS (of nhmpc_functions.c, CasADi's straight-line code, which compiles several
+# times faster at -O0 and stays instrumented). compile_build DRIVER.c [EXTRA_FLAGS...] then
+# fills the array objs, or returns 1 when a compilation failed.
+compile_one() { # compiler source object flags...
+    local cc="$1" src="$2" obj="$3"
+    shift 3
+    if [ ! -f "$obj" ] || [ "$src" -nt "$obj" ] || [ "$BUILD/nhmpc.h" -nt "$obj" ]; then
+        "$cc" "$@" "${FLAGS[@]}" -c "$src" -o "$obj"
+    fi
+}
+
+compile_build() { # driver.c [driver flags...]
+    local driver="$1" src base obj p
+    shift
+    local pids=()
+    objs=()
+    mkdir -p "$OUT/obj" || return 1
+    obj="$OUT/obj/$(basename "${driver%.*}").o"
+    objs+=("$obj")
+    compile_one "$CC" "$driver" "$obj" "$OPT" -std=c99 "$@" & pids+=($!)
+    for src in "$BUILD"/*.c "$BUILD"/*.cpp; do
+        [ -f "$src" ] || continue
+        base="$(basename "$src")"
+        [ "$base" = main_nhmpc.c ] && continue
+        obj="$OUT/obj/${base%.*}.o"
+        objs+=("$obj")
+        case "$base" in
+            nhmpc_functions.c) compile_one "$CC" "$src" "$obj" "$OPT_FUNCTIONS" -std=c99 & pids+=($!) ;;
+            *.cpp) compile_one "$CXX" "$src" "$obj" "$OPT" -std=c++11 & pids+=($!) ;;
+            *) compile_one "$CC" "$src" "$obj" "$OPT" -std=c99 & pids+=($!) ;;
+        esac
+        if [ ${#pids[@]} -ge 2 ]; then wait "${pids[0]}" || return 1; pids=("${pids[@]:1}"); fi
+    done
+    for p in "${pids[@]}"; do wait "$p" || return 1; done
+}
