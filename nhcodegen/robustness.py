@@ -45,7 +45,8 @@ def run(problem, controllers: dict[str, Any], starts: int = 100, seed: int = 0, 
                               "first_failure_step": int(np.argmin(ok)) if not ok.all() else None,
                               "max_input_violation": float(r.input_violation.max(initial=0.0)),
                               "max_state_violation_after_success": float(after_success.max(initial=0.0)),
-                              "final_state_norm": float(np.abs(r.states[-1]).max()), "cost": r.cost})
+                              "final_state_norm": float(np.abs(r.states[-1]).max()), "cost": r.cost,
+                              "max_solve_ms": float(r.solve_time.max(initial=0.0) * 1e3)})
             if bar:
                 bar.update()
     if bar:
@@ -60,17 +61,18 @@ def run(problem, controllers: dict[str, Any], starts: int = 100, seed: int = 0, 
             "max_state_violation_after_success": max(r["max_state_violation_after_success"] for r in runs),
             "inputs_always_in_bounds": all(r["max_input_violation"] <= BOUND_TOLERANCE for r in runs),
             "states_in_bounds_after_success": all(r["max_state_violation_after_success"] <= BOUND_TOLERANCE for r in runs),
+            "max_solve_ms": max(r["max_solve_ms"] for r in runs),
         }
     return {"starts": starts, "seed": seed, "steps": steps, "bound_tolerance": BOUND_TOLERANCE, "table": table, "runs": per}
 
 
 def format_table(r: dict[str, Any]) -> str:
     lines = [f"{r['starts']} random initial states (seed {r['seed']}), {r['steps']} steps each",
-             f"{'controller':<22}{'feasible':>10}{'stabilised':>12}{'max |u| viol':>14}{'max x viol*':>13}  bounds held"]
+             f"{'controller':<22}{'feasible':>10}{'stabilised':>12}{'max |u| viol':>14}{'max x viol*':>13}{'max ms':>9}  bounds held"]
     for name, t in r["table"].items():
         held = t["inputs_always_in_bounds"] and t["states_in_bounds_after_success"]
         lines.append(f"{name:<22}{100 * t['feasible_rate']:>9.0f}%{100 * t['stabilised_rate']:>11.0f}%"
-                     f"{t['max_input_violation']:>14.2e}{t['max_state_violation_after_success']:>13.2e}  {held}")
+                     f"{t['max_input_violation']:>14.2e}{t['max_state_violation_after_success']:>13.2e}{t['max_solve_ms']:>9.1f}  {held}")
     lines.append(f"* plant state after a successful solve; tolerance {r['bound_tolerance']:g}. "
                  "Stabilised: final |x|_inf < 0.05.")
     return "\n".join(lines)
