@@ -41,7 +41,7 @@ int nhmpc_ipopt_set_str(nhmpc_ipopt *solver, const char *name, const char *value
 
 /* Limit each solve to `seconds` of process CPU time (wall_clock = 0) or of wall-clock time
  * (wall_clock = 1); 0 removes the limit. Checked at every IPOPT iteration, so a solve
- * overruns by at most one iteration; a solve stopped this way returns
+ * overruns by IPOPT's initialisation and one iteration at most; a solve stopped this way returns
  * Maximum_CpuTime_Exceeded (-4). 1 on success, 0 for a negative or non-finite value. */
 int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *solver, int wall_clock, double seconds);
 
