@@ -18,8 +18,9 @@ from typing import Any
 
 from . import codegen, targets
 from .errors import NhError
-from .network import MLP, load_network
-from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .models import controller_network
+from .network import MLP
+from .ocp import OCP, OCPSpec
 from .problem import load_problem
 
 ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
@@ -29,13 +30,7 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     problem = load_problem(settings.problem)
     if settings.controller == "imitation":
         raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
-    kind = NETWORK_KIND.get(settings.controller)
-    network = None
-    if kind is not None:
-        from .models import default_model
-
-        path = settings.model or default_model(problem, kind, settings.horizon, settings.tail)
-        network = load_network(path, kind=kind)
+    network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
     return OCP(problem, OCPSpec(settings.controller, settings.horizon, settings.tail), network), network
 
 

@@ -180,24 +180,6 @@ def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int
     return ctrl, horizon, tail
 
 
-def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal"):
-    from .controllers import ImitationController, PythonMPC
-    from .network import load_network
-    from .ocp import NETWORK_KIND, OCP, OCPSpec
-
-    kind = NETWORK_KIND.get(ctrl)
-    network = None
-    if kind is not None:
-        from .models import default_model
-
-        path = model or default_model(problem, kind, horizon, tail)
-        network = load_network(path, kind=kind)
-    if ctrl == "imitation":
-        return ImitationController(problem, network), network
-    ocp = OCP(problem, OCPSpec(ctrl, horizon, tail), network)
-    return PythonMPC(ocp, warm_start=warm_start), network
-
-
 @command("simulate")
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .problem import load_problem
@@ -216,6 +198,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         ctrl, horizon, tail = controller.name, controller.horizon, controller.tail
     else:
         ctrl, horizon, tail = resolve_controller(args, problem)
+        from .controllers import make_python_controller
+
         controller, _ = make_python_controller(problem, ctrl, horizon, tail, args.model, args.warm_start)
     result = run_closed_loop(problem, controller, steps=steps, progress=not args.json and sys.stderr.isatty())
     summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)

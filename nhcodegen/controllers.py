@@ -120,6 +120,17 @@ class PythonMPC:
         return None if self.w_opt is None else self.ocp.states(self.w_opt)
 
 
+def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal"):
+    """Any controller of the paper with the pure-Python backend; returns (controller, network)."""
+    from .models import controller_network
+    from .ocp import OCPSpec
+
+    network = controller_network(problem, ctrl, horizon, tail, model)
+    if ctrl == "imitation":
+        return ImitationController(problem, network), network
+    return PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), network), warm_start=warm_start), network
+
+
 class ImitationController:
     """u = f_imit(x): no optimisation and, as in the paper, no clipping to the input box."""
 

@@ -16,6 +16,17 @@ SHIPPED = {("pendulum", "state", 8, 22): "pendulum_state_8_22.npz",
            ("pendulum", "imitation", 8, 22): "pendulum_imitation_8_22.npz"}
 
 
+def controller_network(problem, controller: str, horizon: int, tail: int, model: str | None):
+    """The network a controller needs (None for baseline/short): ``model`` or the shipped one."""
+    from .network import load_network
+    from .ocp import NETWORK_KIND
+
+    kind = NETWORK_KIND.get(controller)
+    if kind is None:
+        return None
+    return load_network(model or default_model(problem, kind, horizon, tail), kind=kind)
+
+
 def default_model(problem, kind: str, horizon: int, tail: int) -> Path:
     # the imitation network maps x_0 -> u_0: it has no horizon of its own
     key = (problem.name, kind, 8, 22) if kind == "imitation" else (problem.name, kind, horizon, tail)

@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +33,9 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
 
 def code_size(binary: Path) -> dict[str, int]:
     """text/data/bss of an ELF file (GNU size, Berkeley format)."""
-    tool = "size"
-    try:
-        from . import targets  # cross targets know their own size tool
+    from . import targets  # picks the size tool of the binary's architecture
 
-        return targets.code_size(binary)
-    except (ImportError, AttributeError):
-        pass
-    out = subprocess.run([tool, str(binary)], capture_output=True, text=True, check=True).stdout.splitlines()
-    text, data, bss = (int(v) for v in out[1].split()[:3])
-    return {"text": text, "data": data, "bss": bss}
+    return targets.code_size(binary)
 
 
 def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
@@ -73,9 +67,9 @@ def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, An
     from . import targets
 
     native = _summary_lines(subprocess.run([str(native_dir / "main_nhmpc"), str(steps)], capture_output=True, text=True).stdout)
-    t0 = __import__("time").perf_counter()
+    t0 = time.perf_counter()
     emulated = _summary_lines(targets.run_under_qemu(cross_dir, [str(steps)]))
-    seconds = __import__("time").perf_counter() - t0
+    seconds = time.perf_counter() - t0
     cost_n, cost_e = float(native["cost"]), float(emulated["cost"])
     return {"build": str(cross_dir), "target": "aarch64-linux-gnu", "steps": steps,
             "cost_native": cost_n, "cost_qemu": cost_e, "cost_rel_diff": abs(cost_e - cost_n) / max(1e-12, abs(cost_n)),

@@ -81,7 +81,7 @@ def format_table(r: dict[str, Any]) -> str:
 def build_controllers(names: list[str], backend: str, out_dir: Path):
     from .bind import CController
     from .build import build
-    from .cli import make_python_controller
+    from .controllers import make_python_controller
     from .codegen import BuildSettings
     from .problem import load_problem
 

@@ -19,8 +19,8 @@ import numpy as np
 
 from .bind import CController
 from .errors import NhError
-from .network import load_network
-from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .models import controller_network
+from .ocp import OCP, OCPSpec
 from .problem import load_problem
 from .simulate import run_closed_loop
 
@@ -43,12 +43,8 @@ def python_twin(build_dir: Path, manifest: dict[str, Any]):
     problem = load_problem(s["problem"])
     if problem.digest() != manifest["problem_digest"]:
         raise NhError(f"{build_dir}: built from a different definition of problem {problem.name!r}; rebuild it")
-    kind = NETWORK_KIND.get(s["controller"])
-    network = None
-    if kind is not None:
-        from .models import default_model
-
-        network = load_network(s["model"] or default_model(problem, kind, s["horizon"], s["tail"]), kind=kind)
+    network = controller_network(problem, s["controller"], s["horizon"], s["tail"], s["model"])
+    if network is not None:
         if network.digest() != manifest["network"]["digest"]:
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
     ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"]), network)
