@@ -7,7 +7,7 @@ enable_testing()
 
 set(NHMPC_C_FLAGS -O2 -Wall -Wextra -Werror -pedantic)
 
-add_library(nhmpc_runtime STATIC c_runtime/nhmpc_runtime.c)
+add_library(nhmpc_runtime STATIC c_runtime/nhmpc_runtime.c c_runtime/nhmpc_kkt.c)
 set_target_properties(nhmpc_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF POSITION_INDEPENDENT_CODE ON)
 target_compile_options(nhmpc_runtime PRIVATE ${NHMPC_C_FLAGS})
 target_include_directories(nhmpc_runtime PUBLIC c_runtime)
@@ -18,6 +18,12 @@ set_target_properties(test_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED 
 target_compile_options(test_runtime PRIVATE ${NHMPC_C_FLAGS})
 target_link_libraries(test_runtime PRIVATE nhmpc_runtime)
 add_test(NAME runtime COMMAND test_runtime)
+
+add_executable(test_kkt tests/c/test_kkt.c)
+set_target_properties(test_kkt PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
+target_compile_options(test_kkt PRIVATE ${NHMPC_C_FLAGS})
+target_link_libraries(test_kkt PRIVATE nhmpc_runtime)
+add_test(NAME kkt_solver COMMAND test_kkt)
 
 set(NHMPC_BUILD_DIR "" CACHE PATH "a directory made by nhcodegen build")
 if(NHMPC_BUILD_DIR)

@@ -20,6 +20,16 @@
 
 #include "IpIpoptApplication.hpp"
 #include "IpTNLP.hpp"
+#include "nhmpc_kkt.h"
+
+// IPOPT 3.11's HSL loader takes MA27's routines as function pointers: nhcodegen's KKT
+// solver (nhmpc_kkt.c) plugs in there. IPOPT builds without the loader keep MUMPS only.
+#if defined(__has_include)
+#if __has_include("HSLLoader.h")
+#include "HSLLoader.h"
+#define NHMPC_HAVE_KKT_SOLVER 1
+#endif
+#endif
 
 namespace {
 
@@ -146,8 +156,46 @@ static std::mutex solve_lock;
 struct nhmpc_ipopt {
     Ipopt::SmartPtr<Ipopt::IpoptApplication> app;
     Ipopt::SmartPtr<CallbackTNLP> tnlp;
+    nhmpc_nlp nlp;
     bool solved_once = false;
+    bool own_kkt_solver = false;
 };
+
+namespace {
+
+// Rows of IPOPT's augmented system: free variables, then slacks, equality and inequality
+// multipliers (IPOPT 3.11 removes variables with equal bounds and splits g by g_l == g_u).
+void announce_kkt_classes(const nhmpc_nlp &nlp) {
+    int n_x = 0, n_c = 0;
+    for (int i = 0; i < nlp.n; ++i) n_x += nlp.x_l[i] != nlp.x_u[i];
+    for (int j = 0; j < nlp.m; ++j) n_c += nlp.g_l[j] == nlp.g_u[j];
+    nhmpc_kkt_set_classes(n_x, n_c, nlp.m - n_c);
+    nhmpc_kkt_set_order(nlp.kkt_order, nlp.kkt_dim);
+}
+
+bool select_kkt_solver(nhmpc_ipopt *s, bool own) {
+    Ipopt::SmartPtr<Ipopt::OptionsList> o = s->app->Options();
+#ifdef NHMPC_HAVE_KKT_SOLVER
+    if (own) {
+        LSL_setMA27(nhmpc_kkt_ma27ad, nhmpc_kkt_ma27bd, nhmpc_kkt_ma27cd, nhmpc_kkt_ma27id);
+        if (!(o->SetStringValue("linear_solver", "ma27") && o->SetStringValue("linear_system_scaling", "none") &&
+              o->SetNumericValue("ma27_la_init_factor", 1.0) && o->SetNumericValue("ma27_liw_init_factor", 1.0)))
+            return false;
+    }
+#else
+    if (own) return false;
+#endif
+    if (!own && !(o->SetStringValue("linear_solver", "mumps") && o->SetStringValue("linear_system_scaling", "none")))
+        return false;
+    if (s->solved_once) {  // a new solver needs a new analysis of the structure
+        o->SetStringValue("warm_start_same_structure", "no");
+        s->solved_once = false;
+    }
+    s->own_kkt_solver = own;
+    return true;
+}
+
+}  // namespace
 
 extern "C" {
 
@@ -158,6 +206,7 @@ nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user) {
         s = new nhmpc_ipopt;
         s->app = new Ipopt::IpoptApplication();
         s->tnlp = new CallbackTNLP(*nlp, user);
+        s->nlp = *nlp;
         // silent by default: the console journal takes print_level when Initialize runs
         s->app->Options()->SetIntegerValue("print_level", 0);
         s->app->Options()->SetStringValue("sb", "yes");
@@ -165,6 +214,9 @@ nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user) {
             delete s;
             return nullptr;
         }
+#ifdef NHMPC_HAVE_KKT_SOLVER
+        select_kkt_solver(s, true);
+#endif
         return s;
     } catch (...) {
         delete s;
@@ -206,6 +258,15 @@ int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *s, int wall_clock, double seconds) {
     return 1;
 }
 
+int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *s, int own) {
+    if (s == nullptr) return 0;
+    try {
+        return select_kkt_solver(s, own != 0) ? 1 : 0;
+    } catch (...) {
+        return 0;
+    }
+}
+
 int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
     if (s == nullptr || name == nullptr || value == nullptr) return 0;
     try {
@@ -233,6 +294,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
         std::lock_guard<std::mutex> guard(solve_lock);
         s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
         if (!s->solved_once) {
+            if (s->own_kkt_solver) announce_kkt_classes(s->nlp);
             status = s->app->OptimizeTNLP(s->tnlp);
             // the sparsity never changes: later solves keep IPOPT's structures and MUMPS' analysis
             s->solved_once = s->app->Options()->SetStringValue("warm_start_same_structure", "yes");

@@ -4,7 +4,9 @@
  * algorithm at every call: new linear-solver objects, a new symbolic factorization of
  * the KKT matrix. This adapter keeps one IpoptApplication and one TNLP for the life of
  * the controller; after the first solve it re-solves with ReOptimizeTNLP and
- * warm_start_same_structure, so MUMPS keeps its analysis of the (unchanged) sparsity.
+ * warm_start_same_structure, so the linear solver keeps its analysis of the (unchanged)
+ * sparsity. The linear solver is nhcodegen's own (nhmpc_kkt.h) where IPOPT has its HSL
+ * loader (Debian's 3.11 has), else MUMPS.
  *
  * Threads: solves are serialised process-wide by a lock (Debian's MUMPS is not
  * thread-safe), so several handles may be used from several threads safely. */
@@ -26,6 +28,9 @@ typedef struct {
     int (*eval_g)(void *user, const double *x, double *g);
     int (*eval_jac_g)(void *user, const double *x, double *values);
     int (*eval_h)(void *user, const double *x, double obj_factor, const double *lambda, double *values);
+    /* optional pivot order of the KKT matrix (kkt_dim = 0: none), see nhmpc_kkt_set_order */
+    int kkt_dim;
+    const int *kkt_order;
 } nhmpc_nlp;
 
 typedef struct nhmpc_ipopt nhmpc_ipopt;
@@ -38,6 +43,10 @@ void nhmpc_ipopt_free(nhmpc_ipopt *solver);
 int nhmpc_ipopt_set_int(nhmpc_ipopt *solver, const char *name, int value);
 int nhmpc_ipopt_set_num(nhmpc_ipopt *solver, const char *name, double value);
 int nhmpc_ipopt_set_str(nhmpc_ipopt *solver, const char *name, const char *value);
+
+/* The linear solver of IPOPT's KKT systems: own = 1 nhcodegen's sparse LDL^T (nhmpc_kkt.h,
+ * the default where IPOPT has its HSL loader), own = 0 MUMPS. 1 on success, 0 if unavailable. */
+int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *solver, int own);
 
 /* Limit each solve to `seconds` of process CPU time (wall_clock = 0) or of wall-clock time
  * (wall_clock = 1); 0 removes the limit. Checked at every IPOPT iteration, so a solve

@@ -90,22 +90,35 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     build(BuildSettings("baseline", 30, 0, "pendulum", None), base_dir)
 
     say(f"closed loops, interleaved ({steps} steps)")
-    c_nh, c_nh_fast, c_base = CController(nh_dir), CController(nh_dir), CController(base_dir)
+    # name -> (build, options); "mumps" rows are the same controllers on IPOPT's MUMPS (the
+    # linear solver before nhcodegen's KKT solver): the before/after of issue 6 in one run
+    variants = {
+        "c_nh": (nh_dir, {}), "c_nh_fast": (nh_dir, FAST_OPTIONS),
+        "c_nh_fast_mumps": (nh_dir, {**FAST_OPTIONS, "linear_solver_mumps": 1}),
+        "c_baseline": (base_dir, {}), "c_baseline_fast": (base_dir, FAST_OPTIONS),
+        "c_baseline_mumps": (base_dir, {"linear_solver_mumps": 1}),
+    }
+    c_controllers = {}
     try:
-        for k, v in FAST_OPTIONS.items():
-            if c_nh_fast.set_option(k, v) != 0:
-                raise RuntimeError(f"option {k} rejected")
+        for name, (build_dir, options) in variants.items():
+            c_controllers[name] = CController(build_dir)
+            for k, v in options.items():
+                if c_controllers[name].set_option(k, v) != 0:
+                    raise RuntimeError(f"option {k} rejected")
         py_base = PythonMPC(OCP(problem, OCPSpec("baseline", 30)))
-        runs = interleaved(problem, {"c_nh": c_nh, "c_nh_fast": c_nh_fast, "c_baseline": c_base, "python_baseline": py_base}, steps)
+        runs = interleaved(problem, {**c_controllers, "python_baseline": py_base}, steps)
     finally:
-        for c in (c_nh, c_nh_fast, c_base):
+        for c in c_controllers.values():
             c.close()
     result["closed_loops"] = {n: {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"], "cost": r["cost"],
                                   "feasible": r["feasible"], "steps": r["steps"]} for n, r in runs.items()}
     result["fast_options"] = FAST_OPTIONS
     result["ratios"] = {
         "c_baseline_over_c_nh": _ratio(runs["c_baseline"]["ms"], runs["c_nh"]["ms"]),
+        "c_baseline_fast_over_c_nh_fast": _ratio(runs["c_baseline_fast"]["ms"], runs["c_nh_fast"]["ms"]),
         "c_baseline_over_c_nh_fast": _ratio(runs["c_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
+        "c_nh_fast_mumps_over_c_nh_fast": _ratio(runs["c_nh_fast_mumps"]["ms"], runs["c_nh_fast"]["ms"]),
+        "c_baseline_mumps_over_c_baseline": _ratio(runs["c_baseline_mumps"]["ms"], runs["c_baseline"]["ms"]),
         "python_baseline_over_c_nh": _ratio(runs["python_baseline"]["ms"], runs["c_nh"]["ms"]),
         "python_baseline_over_c_nh_fast": _ratio(runs["python_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
     }

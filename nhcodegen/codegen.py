@@ -39,7 +39,7 @@ TEMPLATE_MAP = {
     "CMakeLists.txt.j2": "CMakeLists.txt",
     "main_nhmpc.c.j2": "main_nhmpc.c",
 }
-RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
+RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_kkt.h", "nhmpc_kkt.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
 CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 
@@ -154,6 +154,7 @@ def ipopt_option_rows(options: dict[str, Any]) -> list[tuple[str, str, str]]:
 
 def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[str, Any]:
     p = ocp.problem
+    kkt_order = ocp.kkt_elimination_order()
     n_states = ocp.M + 1 + (ocp.spec.tail if ocp.tail_function is not None else 0)
     return {
         "version": __version__, "input_hash": input_hash, "controller": ocp.spec.controller,
@@ -169,6 +170,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         **{k: exported[k] for k in ("step_sz_arg", "step_sz_res", "step_sz_iw", "step_sz_w")},
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
         "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
+        "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
     }
 
 

@@ -165,6 +165,44 @@ class OCP:
         opts = {"ipopt": ipopt, "print_time": False, "expand": expand, "error_on_fail": False}
         return ca.nlpsol(f"nhmpc_{self.spec.controller.replace('-', '_')}", "ipopt", self.nlp, opts)
 
+    # ---- structure ---------------------------------------------------------------
+    def kkt_elimination_order(self) -> np.ndarray:
+        """A pivot order for IPOPT's KKT matrix of this NLP: the Riccati order.
+
+        IPOPT's augmented system has rows [free variables | slacks of the inequalities |
+        equality multipliers | inequality multipliers]. Eliminating the tail's inequality
+        rows first (each slack, then its multiplier), then stage by stage backwards (u_k,
+        x_k, then the rows of the constraint that defines x_k) never pivots on a multiplier
+        before the variables that fill its zero diagonal, and keeps the factor banded: the
+        factorisation is a Riccati recursion, stable when the stage Hessians are positive.
+        Empty when IPOPT would drop fixed variables (then the runtime orders by itself).
+        """
+        if np.any(self.lbw == self.ubw):
+            return np.zeros(0, dtype=int)
+        n_x = self.n_w
+        equality = self.lbg == self.ubg
+        rank = np.where(equality, np.cumsum(equality) - 1, np.cumsum(~equality) - 1)
+        n_c = int(equality.sum())
+        n_d = self.n_g - n_c
+
+        def rows(j: int) -> list[int]:  # the KKT rows of constraint j
+            if equality[j]:
+                return [n_x + n_d + int(rank[j])]
+            return [n_x + int(rank[j]), n_x + n_d + n_c + int(rank[j])]
+
+        stage_rows = self.nx * (self.M + 1)  # x_0 - p, then the dynamics of each stage
+        order = [r for j in range(stage_rows, self.n_g) if not equality[j] for r in rows(j)]
+        for k in range(self.M, -1, -1):
+            if k < self.M:
+                order += [int(i) for i in self.u_index[k]]
+            order += [int(i) for i in self.x_index[k]]
+            if k == self.M:
+                order += [r for j in range(stage_rows, self.n_g) if equality[j] for r in rows(j)]
+            order += [r for j in range(self.nx * k, self.nx * (k + 1)) for r in rows(j)]
+        order = np.array(order, dtype=int)
+        assert sorted(order) == list(range(n_x + n_c + 2 * n_d)), "KKT order is not a permutation"
+        return order
+
     # ---- trajectories ----------------------------------------------------------
     def initial_guess(self, x_init: np.ndarray) -> np.ndarray:
         w0 = np.zeros(self.n_w)

@@ -187,3 +187,22 @@ def test_firmware_example_and_ctest(nh_build, tmp_path):
     # the same network in the pure-Python nh controller
     py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
     assert abs(float(summary["cost"]) - py["cost"]) / py["cost"] < 0.005
+
+
+@pytest.mark.parametrize("controller,horizon,tail", [("baseline", 30, 0), ("nh", 8, 22), ("nh-nobounds", 8, 22),
+                                                     ("cost", 8, 22), ("phi_gamma", 8, 22)])
+def test_kkt_elimination_order_is_a_stagewise_permutation(pendulum, controller, horizon, tail):
+    """The KKT pivot order covers IPOPT's augmented system once, and every multiplier row comes after a variable it couples."""
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, OCPSpec
+
+    ocp = OCP(pendulum, OCPSpec(controller, horizon, tail), network=controller_network(pendulum, controller, horizon, tail, None))
+    order = ocp.kkt_elimination_order()
+    equality = ocp.lbg == ocp.ubg
+    n_c, n_d = int(equality.sum()), int((~equality).sum())
+    assert sorted(order.tolist()) == list(range(ocp.n_w + n_c + 2 * n_d))
+    position = np.empty_like(order)
+    position[order] = np.arange(order.size)
+    # x_0 = p (rows n_w + n_d .. + nx) is eliminated after x_0's variables, and x_0's after u_0's
+    x0_rows = ocp.n_w + n_d + np.arange(pendulum.nx)
+    assert position[x0_rows].min() > position[ocp.x_index[0]].max() > position[ocp.u_index[0]].max()
