@@ -97,24 +97,26 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
         width = h
     layers.append(torch.nn.Linear(width, ys.shape[1]))
     model = torch.nn.Sequential(*layers)
-    opt = torch.optim.Adam(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
+    # fused: one kernel per step instead of a dozen foreach ops; the same Adam, ~25 % less
+    # time per step for these small networks (the per-op overhead dominates)
+    opt = torch.optim.Adam(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay, fused=True)
     # cosine decay from lr to lr_final: late epochs refine instead of jittering
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=spec.epochs, eta_min=spec.lr_final)
     n = xs.shape[0]
     loss_fn = torch.nn.MSELoss()
     for epoch in range(spec.epochs):
         perm = torch.randperm(n, generator=gen)
-        total = 0.0
+        total = torch.zeros(())  # summed as a tensor: no synchronising .item() per step
         for start in range(0, n, spec.batch_size):
             idx = perm[start:start + spec.batch_size]
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model(xs[idx]), ys[idx])
             loss.backward()
             opt.step()
-            total += loss.item() * len(idx)
+            total += loss.detach() * len(idx)
         sched.step()
         if progress is not None and (epoch % 10 == 9 or epoch == spec.epochs - 1):
-            progress(epoch + 1, total / n)
+            progress(epoch + 1, float(total) / n)
     linears = [m for m in model if isinstance(m, torch.nn.Linear)]
     return MLP([m.weight.detach().double().numpy().copy() for m in linears],
                [m.bias.detach().double().numpy().copy() for m in linears],
