@@ -159,6 +159,8 @@ struct nhmpc_ipopt {
     nhmpc_nlp nlp;
     bool solved_once = false;
     bool own_kkt_solver = false;
+    double cold_mu = 0.1;  // IPOPT's mu_init for solves from scratch (its default)
+    double warm_mu = 0.0;  // mu_init for solves from the last duals; 0: the same as cold
 };
 
 namespace {
@@ -246,7 +248,9 @@ int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
 int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
     if (s == nullptr || name == nullptr) return 0;
     try {
-        return s->app->Options()->SetNumericValue(name, value) ? 1 : 0;
+        if (!s->app->Options()->SetNumericValue(name, value)) return 0;
+        if (std::strcmp(name, "mu_init") == 0) s->cold_mu = value;
+        return 1;
     } catch (...) {
         return 0;
     }
@@ -255,6 +259,12 @@ int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
 int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *s, int wall_clock, double seconds) {
     if (s == nullptr || !(seconds >= 0.0) || !std::isfinite(seconds)) return 0;
     (wall_clock ? s->tnlp->wall_limit : s->tnlp->cpu_limit) = seconds;
+    return 1;
+}
+
+int nhmpc_ipopt_set_warm_mu_init(nhmpc_ipopt *s, double mu) {
+    if (s == nullptr || !(mu > 0.0) || !std::isfinite(mu)) return 0;
+    s->warm_mu = mu;
     return 1;
 }
 
@@ -293,6 +303,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
         s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
+        s->app->Options()->SetNumericValue("mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
         if (!s->solved_once) {
             if (s->own_kkt_solver) announce_kkt_classes(s->nlp);
             status = s->app->OptimizeTNLP(s->tnlp);

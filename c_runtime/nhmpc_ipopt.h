@@ -44,6 +44,11 @@ int nhmpc_ipopt_set_int(nhmpc_ipopt *solver, const char *name, int value);
 int nhmpc_ipopt_set_num(nhmpc_ipopt *solver, const char *name, double value);
 int nhmpc_ipopt_set_str(nhmpc_ipopt *solver, const char *name, const char *value);
 
+/* The initial barrier parameter of solves that start from the last duals (warm_duals = 1);
+ * solves from scratch keep mu_init. A warm start near the optimum needs a small barrier,
+ * a cold start IPOPT's default. 1 on success, 0 unless mu > 0 and finite. */
+int nhmpc_ipopt_set_warm_mu_init(nhmpc_ipopt *solver, double mu);
+
 /* The linear solver of IPOPT's KKT systems: own = 1 nhcodegen's sparse LDL^T (nhmpc_kkt.h,
  * the default where IPOPT has its HSL loader), own = 0 MUMPS. 1 on success, 0 if unavailable. */
 int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *solver, int own);

@@ -20,15 +20,11 @@ import numpy as np
 from . import machine
 from .bind import CController
 from .build import build
-from .codegen import BuildSettings
+from .codegen import RUNTIME_DEFAULTS, BuildSettings
 from .controllers import PythonMPC
 from .ocp import OCP, OCPSpec
 from .problem import load_problem
 
-# Dual warm start with small pushes and a small initial barrier: about half the IPOPT
-# iterations of the primal warm start, same closed loop (J within 1e-8 on the swing-up).
-FAST_OPTIONS = {"warm_start": 1, "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
-                "warm_start_slack_bound_push": 1e-9, "mu_init": 1e-6}
 PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
 
 
@@ -90,12 +86,14 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     build(BuildSettings("baseline", 30, 0, "pendulum", None), base_dir)
 
     say(f"closed loops, interleaved ({steps} steps)")
-    # name -> (build, options); "mumps" rows are the same controllers on IPOPT's MUMPS (the
-    # linear solver before nhcodegen's KKT solver): the before/after of issue 6 in one run
+    # name -> (build, options on top of the controller's runtime defaults). "primal": the
+    # primal-only warm start (the defaults warm-start the duals too); "mumps": IPOPT's MUMPS
+    # instead of nhcodegen's KKT solver. Before/after of issue 6 in one run.
     variants = {
-        "c_nh": (nh_dir, {}), "c_nh_fast": (nh_dir, FAST_OPTIONS),
-        "c_nh_fast_mumps": (nh_dir, {**FAST_OPTIONS, "linear_solver_mumps": 1}),
-        "c_baseline": (base_dir, {}), "c_baseline_fast": (base_dir, FAST_OPTIONS),
+        "c_nh": (nh_dir, {}), "c_nh_primal": (nh_dir, {"warm_start": 0}),
+        "c_nh_mumps": (nh_dir, {"linear_solver_mumps": 1}),
+        "c_nh_mumps_primal": (nh_dir, {"linear_solver_mumps": 1, "warm_start": 0}),
+        "c_baseline": (base_dir, {}), "c_baseline_primal": (base_dir, {"warm_start": 0}),
         "c_baseline_mumps": (base_dir, {"linear_solver_mumps": 1}),
     }
     c_controllers = {}
@@ -112,38 +110,44 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
             c.close()
     result["closed_loops"] = {n: {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"], "cost": r["cost"],
                                   "feasible": r["feasible"], "steps": r["steps"]} for n, r in runs.items()}
-    result["fast_options"] = FAST_OPTIONS
-    result["ratios"] = {
-        "c_baseline_over_c_nh": _ratio(runs["c_baseline"]["ms"], runs["c_nh"]["ms"]),
-        "c_baseline_fast_over_c_nh_fast": _ratio(runs["c_baseline_fast"]["ms"], runs["c_nh_fast"]["ms"]),
-        "c_baseline_over_c_nh_fast": _ratio(runs["c_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
-        "c_nh_fast_mumps_over_c_nh_fast": _ratio(runs["c_nh_fast_mumps"]["ms"], runs["c_nh_fast"]["ms"]),
-        "c_baseline_mumps_over_c_baseline": _ratio(runs["c_baseline_mumps"]["ms"], runs["c_baseline"]["ms"]),
-        "python_baseline_over_c_nh": _ratio(runs["python_baseline"]["ms"], runs["c_nh"]["ms"]),
-        "python_baseline_over_c_nh_fast": _ratio(runs["python_baseline"]["ms"], runs["c_nh_fast"]["ms"]),
-    }
+    result["runtime_defaults"] = RUNTIME_DEFAULTS
+    pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
+             ("c_nh_mumps", "c_nh"), ("c_nh_mumps_primal", "c_nh"), ("c_baseline_mumps", "c_baseline")]
+    result["ratios"] = {f"{slow}_over_{fast}": _ratio(runs[slow]["ms"], runs[fast]["ms"]) for slow, fast in pairs}
 
     say("datagen throughput")
-    from .dataset import DataSpec, generate
+    from .dataset import DataSpec, build_c_engine, generate
 
     n_gen = PAPER_SAMPLES if full else datagen_samples
     with tempfile.TemporaryDirectory() as tmp:
         val = n_gen // 6
-        t0 = time.perf_counter()
-        generate(DataSpec("pendulum", 8, 22, 0.25, n_gen - val, val, 0), Path(tmp) / "d.npz", progress=False)
-        gen_s = time.perf_counter() - t0
-        result["datagen"] = {"samples": n_gen, "seconds": gen_s, "samples_per_s": n_gen / gen_s,
-                             "paper_size_seconds": gen_s * PAPER_SAMPLES / n_gen, "projected": not full}
+        spec = DataSpec("pendulum", 8, 22, 0.25, n_gen - val, val, 0)
+        result["datagen"] = {}
+        for engine in ("c", "python"):  # the C engine's Phi_gamma build is timed separately
+            build_s = 0.0
+            if engine == "c":
+                t0 = time.perf_counter()
+                build_c_engine(spec, problem)
+                build_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            generate(spec, Path(tmp) / f"d_{engine}.npz", progress=False, engine=engine)
+            gen_s = time.perf_counter() - t0
+            result["datagen"][engine] = {"samples": n_gen, "seconds": gen_s, "samples_per_s": n_gen / gen_s,
+                                         "build_seconds": build_s, "paper_size_seconds": gen_s * PAPER_SAMPLES / n_gen,
+                                         "projected": not full}
+            if full:
+                break  # the Python engine at paper size takes several minutes; measured at small sizes only
 
         say("training throughput (one paper-size state network)")
         from .dataset import load_dataset
         from .train import TrainSpec, features_labels, fit
 
-        data = load_dataset(Path(tmp) / "d.npz")
+        data = load_dataset(Path(tmp) / "d_c.npz")
         x, y = features_labels(problem, data, "state", "train")
         reps = -(-25000 // len(x))
         x, y = np.tile(x, (reps, 1))[:25000], np.tile(y, (reps, 1))[:25000]  # paper-size batch workload
         epochs = PAPER_EPOCHS if full else train_epochs
+        fit(x[:64], y[:64], TrainSpec("state", epochs=1), seed=0)  # torch's one-off start-up is not training time
         t0 = time.perf_counter()
         fit(x, y, TrainSpec("state", epochs=epochs), seed=0)
         tr_s = time.perf_counter() - t0
@@ -160,10 +164,14 @@ def format_table(r: dict[str, Any]) -> str:
         s = c["solve_ms"]
         lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
     lines += ["", "ratios (median of per-step ratios, same run):"]
-    lines += [f"  {k:<34}{v:>7.2f}x" for k, v in r["ratios"].items()]
-    d, t = r["datagen"], r["training"]
-    lines += ["", f"datagen      {d['samples']} samples in {d['seconds']:.1f} s ({d['samples_per_s']:.1f}/s); "
-                  f"30 000 samples: {d['paper_size_seconds']:.0f} s{' (projected)' if d['projected'] else ''}",
+    lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
+    t = r["training"]
+    lines.append("")
+    for engine, d in r["datagen"].items():
+        built = f" (+ {d['build_seconds']:.1f} s to build Phi_gamma)" if engine == "c" else ""
+        lines.append(f"datagen {engine:<7}{d['samples']} samples in {d['seconds']:.1f} s ({d['samples_per_s']:.1f}/s){built}; "
+                     f"30 000 samples: {d['paper_size_seconds']:.0f} s{' (projected)' if d['projected'] else ''}")
+    lines += [
               f"training     {t['epochs']} epochs x 25 000 samples in {t['seconds']:.1f} s; 2 500 epochs: "
               f"{t['paper_size_seconds']:.0f} s{' (projected)' if t['projected'] else ''}",
               f"build        nh (8, 22) from scratch in {r['build_from_scratch_s']:.1f} s"]

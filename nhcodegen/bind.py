@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -66,7 +67,10 @@ def compile_module(build_dir: str | Path):
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))
             cache.mkdir(exist_ok=True)
             so = cache / built.name
-            shutil.copy2(built, so)
+            # atomic: another process may be globbing for the module right now
+            partial = cache / f".{built.name}.{os.getpid()}.partial"
+            shutil.copy2(built, partial)
+            os.replace(partial, so)
         except Exception as exc:
             raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}") from None
         finally:

@@ -31,7 +31,8 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     if settings.controller == "imitation":
         raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
-    return OCP(problem, OCPSpec(settings.controller, settings.horizon, settings.tail), network), network
+    spec = OCPSpec(settings.controller, settings.horizon, settings.tail, settings.gamma)
+    return OCP(problem, spec, network), network
 
 
 def _check_tools(target: str = "native") -> list[str]:

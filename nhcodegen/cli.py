@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=8, help="M: stages of the real model in the neural horizon controller")
     p.add_argument("--tail", type=int, default=22, help="N - M: stages the network predicts (tightened by gamma)")
     p.add_argument("--gamma", type=float, default=0.25, help="tightening of the tail stages (infinity-norm ball)")
+    p.add_argument("--engine", default="python", choices=("python", "c"),
+                   help="solver of Phi_gamma: CasADi + IPOPT, or its generated C controller (built first, several times faster)")
     p.add_argument("--samples", type=int, default=25000, help="training samples")
     p.add_argument("--val", type=int, default=5000, help="validation samples")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same file)")
@@ -238,7 +240,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
     result = generate(spec, out, workers=args.workers, progress=sys.stderr.isatty() or not args.json,
-                      command=_fmt_command(args.argv))
+                      command=_fmt_command(args.argv), engine=args.engine)
     if args.json:
         print(json.dumps(result))
     else:

@@ -28,9 +28,15 @@ from . import __version__
 from .network import MLP
 from .ocp import OCP, X0_BOUND_TOL
 
-C_FLAGS = ("-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
+C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
+# Options every generated controller starts with (nhmpc_set_option names): warm start from
+# the last primal-dual solution with small pushes and a small barrier for those solves (cold
+# solves keep IPOPT's mu_init). Half the IPOPT iterations of a primal warm start on the
+# swing-up at the same closed loop (J equal to 1e-9 relative); see README "Performance".
+RUNTIME_DEFAULTS = {"warm_start": 1, "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                    "warm_start_slack_bound_push": 1e-9, "warm_start_mu_init": 1e-6}
 # template -> output file; the table is the whole rendering step
 TEMPLATE_MAP = {
     "nhmpc.h.j2": "nhmpc.h",
@@ -108,6 +114,31 @@ def silence_unused_parameters(text: str) -> str:
     return "".join(out)
 
 
+# CasADi's dense product z += x y for column-major x, as it writes it and as we reorder it: the
+# innermost loop over the rows of x (contiguous) instead of its columns (strided by nrow_x),
+# so the compiler vectorises the matrix-vector products of the network. Every z[j] still sums
+# its k terms in the same order: the results are bit-for-bit the same (no FP contraction in ISO C).
+_DENSE_PRODUCT_STRIDED = """    for (i=0; i<ncol_y; ++i) {
+      for (j=0; j<nrow_x; ++j) {
+        for (k=0; k<ncol_x; ++k) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
+        }
+      }
+    }"""
+_DENSE_PRODUCT_CONTIGUOUS = """    for (i=0; i<ncol_y; ++i) {
+      for (k=0; k<ncol_x; ++k) {
+        for (j=0; j<nrow_x; ++j) {
+          z[j + i*nrow_x] += x[j + k*nrow_x] * y[k + i*ncol_x];
+        }
+      }
+    }"""
+
+
+def contiguous_dense_products(text: str) -> str:
+    """Reorder the loops of casadi_mtimes_dense (profile: 19 % of a solve, strided access)."""
+    return text.replace(_DENSE_PRODUCT_STRIDED, _DENSE_PRODUCT_CONTIGUOUS)
+
+
 def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
     fns = generated_functions(ocp)
     cg = ca.CodeGenerator("nhmpc_functions", {"with_header": True, "casadi_int": "int", "verbose": False})
@@ -115,7 +146,7 @@ def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
         cg.add(fn)
     cg.generate(str(out_dir) + "/")
     source = out_dir / "nhmpc_functions.c"
-    source.write_text(silence_unused_parameters(source.read_text()))
+    source.write_text(contiguous_dense_products(silence_unused_parameters(source.read_text())))
     jac = fns["nhmpc_nlp_jac_g"].sparsity_out(1)
     hess = fns["nhmpc_nlp_hess_l"].sparsity_out(0)
     if not hess.is_triu():
@@ -171,6 +202,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
         "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
+        "runtime_defaults": [(name, c_double(value)) for name, value in RUNTIME_DEFAULTS.items()],
     }
 
 
@@ -207,6 +239,7 @@ class BuildSettings:
     problem: str
     model: str | None
     target: str = "native"
+    gamma: float = 0.0  # tightening of the tail (phi_gamma, the data-generation OCP)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -216,7 +249,8 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
     blob = {
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
-        "ipopt_options": ocp.ipopt_options, "target": settings.target, "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
+        "ipopt_options": ocp.ipopt_options, "runtime_defaults": RUNTIME_DEFAULTS, "target": settings.target,
+        "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
     }
@@ -231,7 +265,7 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "input_hash": digest, "settings": settings.as_dict(),
         "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
-                "ipopt_options": ocp.ipopt_options},
+                "ipopt_options": ocp.ipopt_options, "runtime_defaults": RUNTIME_DEFAULTS},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "train_command": network.metadata.get("train_command"),

@@ -12,6 +12,7 @@ with any ``--workers``.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -62,43 +63,95 @@ def _chain_sizes(n: int) -> list[int]:
     return [base + (1 if i < extra else 0) for i in range(chains)]
 
 
+ENGINES = ("python", "c")
+
+
+class PythonEngine:
+    """Phi_gamma solved by CasADi + IPOPT; a continuation starts from the shifted last optimum."""
+
+    def __init__(self, spec: DataSpec, problem: Problem):
+        from .controllers import PythonMPC
+        from .ocp import OCP, OCPSpec
+
+        self.ocp = OCP(problem, OCPSpec("phi_gamma", spec.horizon, spec.tail, spec.gamma))
+        self.mpc, self.w = PythonMPC(self.ocp), None
+
+    def solve(self, x: np.ndarray, fresh: bool):
+        guess = None if fresh or self.w is None else self.ocp.shift(self.w)
+        sol, info = self.mpc.solve(x, guess)
+        if not info.success:
+            self.w = None
+            return None, None, info
+        self.w = np.asarray(sol["x"]).reshape(-1)
+        return self.ocp.states(self.w), self.ocp.inputs(self.w), info
+
+
+class CEngine:
+    """Phi_gamma solved by its generated C controller (same shift warm start, in C)."""
+
+    def __init__(self, build_dir: str | Path):
+        from .bind import CController
+
+        self.controller = CController(build_dir)
+
+    def solve(self, x: np.ndarray, fresh: bool):
+        if fresh:
+            self.controller.reset()
+        _, info = self.controller(x)
+        if not info.success:
+            self.controller.reset()
+            return None, None, info
+        states, inputs = self.controller.predicted()
+        return states, inputs, info
+
+
+def build_c_engine(spec: DataSpec, problem: Problem) -> Path:
+    """The generated C controller of Phi_gamma, built once per settings in the user cache."""
+    from .bind import compile_module
+    from .build import build
+    from .codegen import BuildSettings
+
+    settings = BuildSettings("phi_gamma", spec.horizon, spec.tail, spec.problem, None, gamma=spec.gamma)
+    tag = hashlib.sha256(json.dumps([problem.digest(), spec.horizon, spec.tail, spec.gamma]).encode()).hexdigest()[:16]
+    out = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nhcodegen" / "datagen" / f"{problem.name}-{tag}"
+    build(settings, out)
+    compile_module(out)  # once here, not in every worker
+    return out
+
+
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(spec: DataSpec, queue) -> None:
-    from .controllers import PythonMPC
-    from .ocp import OCP, OCPSpec
-
+def _worker_init(spec: DataSpec, engine_build: str | None, queue) -> None:
     problem = load_problem(spec.problem)
-    ocp = OCP(problem, OCPSpec("phi_gamma", spec.horizon, spec.tail, spec.gamma))
-    _WORKER.update(problem=problem, ocp=ocp, mpc=PythonMPC(ocp), queue=queue, fresh_prob=spec.fresh_prob)
+    engine = CEngine(engine_build) if engine_build else PythonEngine(spec, problem)
+    _WORKER.update(problem=problem, engine=engine, queue=queue, fresh_prob=spec.fresh_prob)
 
 
 def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.ndarray]:
     n, seed_seq, chain_id = args
-    problem, ocp, mpc, queue, fresh_prob = (_WORKER[k] for k in ("problem", "ocp", "mpc", "queue", "fresh_prob"))
+    problem, engine, queue, fresh_prob = (_WORKER[k] for k in ("problem", "engine", "queue", "fresh_prob"))
     rng = np.random.default_rng(seed_seq)
     lo = problem.sample_center - problem.sample_halfwidth
     hi = problem.sample_center + problem.sample_halfwidth
     X, U, iters, fresh_flags = [], [], [], []
     failures = 0
-    x, guess, fresh = rng.uniform(lo, hi), None, True
+    x, fresh = rng.uniform(lo, hi), True
     reported = 0
     while len(X) < n:
-        sol, info = mpc.solve(x, guess)
+        states, inputs, info = engine.solve(x, fresh)
         if info.success:
-            w = np.asarray(sol["x"]).reshape(-1)
-            X.append(ocp.states(w))
-            U.append(ocp.inputs(w))
+            X.append(states)
+            U.append(inputs)
             iters.append(info.iterations)
             fresh_flags.append(fresh)
             if rng.uniform() < fresh_prob:
-                x, guess, fresh = rng.uniform(lo, hi), None, True
+                x, fresh = rng.uniform(lo, hi), True
             else:
-                x, guess, fresh = X[-1][1].copy(), ocp.shift(w), False
+                x, fresh = X[-1][1].copy(), False
         else:
             failures += 1
-            x, guess, fresh = rng.uniform(lo, hi), None, True
+            x, fresh = rng.uniform(lo, hi), True
         if queue is not None and len(X) - reported >= 20:
             queue.put(len(X) - reported)
             reported = len(X)
@@ -109,11 +162,17 @@ def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.nd
 
 
 def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress: bool = True,
-             command: str | None = None) -> dict[str, Any]:
-    """Run all chains, verify the tightening, and write the data set atomically."""
+             command: str | None = None, engine: str = "python") -> dict[str, Any]:
+    """Run all chains, verify the tightening, and write the data set atomically.
+
+    ``engine``: "python" (CasADi + IPOPT) or "c" (the generated C controller of Phi_gamma,
+    built first: several times faster; same OCP, optima equal to solver tolerance)."""
     problem = load_problem(spec.problem)
     spec.check(problem)
+    if engine not in ENGINES:
+        raise NhError(f"--engine {engine}: choose one of {', '.join(ENGINES)}")
     ensure_writable_dir(Path(out).parent, "-o")
+    engine_build = str(build_c_engine(spec, problem)) if engine == "c" else None
     workers = workers or os.cpu_count() or 1
     root = np.random.SeedSequence(spec.seed)
     train_seq, val_seq = root.spawn(2)
@@ -133,7 +192,7 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
     try:
         results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, initializer=_worker_init,
-                                    initargs=(spec,), on_message=bar.update if bar else None)
+                                    initargs=(spec, engine_build), on_message=bar.update if bar else None)
     finally:
         if bar:
             bar.close()
@@ -169,6 +228,7 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         "fresh_fraction": float(np.mean(np.concatenate([d["fresh"] for d in splits.values()]))),
         "chains": len(jobs),
         "max_tail_excess_over_tightened_box": worst,
+        "engine": engine,
     }
     meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **dataclasses.asdict(spec),
             "problem_settings": {k: v for k, v in problem.describe().items() if k != "dynamics"},

@@ -47,7 +47,7 @@ def python_twin(build_dir: Path, manifest: dict[str, Any]):
     if network is not None:
         if network.digest() != manifest["network"]["digest"]:
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
-    ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"]), network)
+    ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"], s.get("gamma", 0.0)), network)
     return problem, PythonMPC(ocp)
 
 
@@ -114,6 +114,12 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
                     np.array(rec["dtraj"]))
 
 
+def _set_options(c: CController, options: dict[str, float]) -> None:
+    for name, value in options.items():
+        if c.set_option(name, value) != 0:
+            raise NhError(f"{c.build_dir}: the controller rejected option {name} = {value}; rebuild it")
+
+
 def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False) -> dict[str, Any]:
     build_dir = Path(build_dir)
     c = CController(build_dir)
@@ -123,7 +129,12 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         if steps < 1:
             raise NhError(f"--steps {steps}: must be a positive integer")
         t0 = time.perf_counter()
+        # like for like: the Python twin warm-starts from the shifted primal solution only, so the
+        # lockstep runs the C controller that way too; the closed loops then compare the C
+        # controller as built (its own runtime defaults, e.g. the dual warm start) with the twin
+        _set_options(c, {"warm_start": 0})
         ls = lockstep(problem, py, c, steps, progress)
+        _set_options(c, c.manifest["ocp"].get("runtime_defaults", {}))
         loop_py = run_closed_loop(problem, py, steps=steps)
         loop_c = run_closed_loop(problem, c, steps=steps)
     finally:

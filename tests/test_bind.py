@@ -84,9 +84,9 @@ def test_dual_warm_start_same_loop_fewer_iterations(short_build, pendulum):
     from nhcodegen.simulate import run_closed_loop
 
     with CController(short_build) as c:
+        dual = run_closed_loop(pendulum, c, steps=60)  # the default
+        assert c.set_option("warm_start", 0) == 0
         primal = run_closed_loop(pendulum, c, steps=60)
-        assert c.set_option("warm_start", 1) == 0
-        dual = run_closed_loop(pendulum, c, steps=60)
     assert primal.feasible and dual.feasible
     assert abs(primal.cost - dual.cost) / primal.cost < 1e-6
     assert dual.iterations.sum() < primal.iterations.sum()

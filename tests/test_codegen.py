@@ -206,3 +206,9 @@ def test_kkt_elimination_order_is_a_stagewise_permutation(pendulum, controller, 
     # x_0 = p (rows n_w + n_d .. + nx) is eliminated after x_0's variables, and x_0's after u_0's
     x0_rows = ocp.n_w + n_d + np.arange(pendulum.nx)
     assert position[x0_rows].min() > position[ocp.x_index[0]].max() > position[ocp.u_index[0]].max()
+
+
+def test_dense_products_are_reordered_in_the_generated_code(nh_build):
+    """The loop order of CasADi's dense product is rewritten (vectorisable); if CasADi's text changes, this says so."""
+    text = (nh_build / "nhmpc_functions.c").read_text()
+    assert codegen._DENSE_PRODUCT_CONTIGUOUS in text and codegen._DENSE_PRODUCT_STRIDED not in text

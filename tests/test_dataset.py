@@ -60,3 +60,24 @@ def test_corrupt_data_file(tmp_path, small_dataset):
     bad.write_bytes(small_dataset.read_bytes()[:1000])
     with pytest.raises(NhError, match="not a readable"):
         load_dataset(bad)
+
+
+def test_c_engine_gives_the_python_engines_optima(tmp_path, monkeypatch):
+    """The generated C controller of Phi_gamma as datagen engine: same chains, same optima to solver tolerance."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    spec = DataSpec("pendulum", 8, 22, 0.25, 40, 10, 5)
+    py = generate(spec, tmp_path / "py.npz", workers=1, progress=False)
+    c = generate(spec, tmp_path / "c.npz", workers=2, progress=False, engine="c")
+    assert c["engine"] == "c" and py["engine"] == "python" and c["tightening_verified"]
+    a, b = load_dataset(tmp_path / "py.npz"), load_dataset(tmp_path / "c.npz")
+    for split in ("train", "val"):
+        xa, ua = a.split(split)
+        xb, ub = b.split(split)
+        assert xa.shape == xb.shape == (len(xa), 31, 4) and len(xa) > 0
+        # the optima agree to IPOPT's tolerance; late tail stages, where velocities weigh 1e-5 in
+        # the cost, are flat directions and differ most (measured: 6e-5 in x, 3e-3 N in u)
+        np.testing.assert_allclose(xb, xa, atol=1e-3)
+        np.testing.assert_allclose(ub, ua, atol=1e-2)
+        assert np.mean(np.abs(xb - xa)) < 1e-6
+    with pytest.raises(NhError, match="--engine"):
+        generate(spec, tmp_path / "x.npz", workers=1, progress=False, engine="matlab")

@@ -189,7 +189,7 @@ static const char *const valid_names[] = {"max_iter", "max_cpu_time", "tol", "ac
                                           "warm_start_bound_push", "warm_start_mult_bound_push",
                                           "warm_start_slack_bound_push", "warm_start_bound_frac",
                                           "warm_start_slack_bound_frac", "bound_push", "bound_frac",
-                                          "linear_solver_mumps"};
+                                          "linear_solver_mumps", "warm_start_mu_init"};
 #define N_VALID (sizeof valid_names / sizeof valid_names[0])
 static const char *const invalid_names[] = {
     "", "MAX_ITER", "max_iter ", " tol", "max_ite", "max_iterx", "linear_solver", "warm_start_init_point",
