@@ -1,7 +1,7 @@
 """``nhcodegen bench``: the performance figures of issue 6 in one invocation.
 
-Closed loops of the compared controllers run interleaved step by step (each on its own
-plant), so machine noise hits all of them alike; every ratio is the median of per-step
+Each compared pair of controllers runs its closed loops interleaved step by step (each on
+its own plant), so machine noise hits both alike; every ratio is the median of per-step
 ratios over the steps both controllers ran. Offline figures (datagen, training, build)
 are measured by running the real code; at reduced sizes they are projected linearly to
 the paper's sizes and labelled as projections (``--full`` runs the paper sizes).
@@ -30,9 +30,11 @@ PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
 
 def _stats(ms: np.ndarray) -> dict[str, float]:
     if ms.size == 0:
-        return {k: float("nan") for k in ("median", "p95", "p99", "max", "mean")}
+        return {k: float("nan") for k in ("median", "p95", "p99", "max", "max_after_first", "mean")}
+    # step 0 is a cold start (no previous solution): firmware can take it before its first deadline
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
-            "max": float(ms.max()), "mean": float(ms.mean())}
+            "max": float(ms.max()), "max_after_first": float(ms[1:].max()) if ms.size > 1 else float("nan"),
+            "mean": float(ms.mean())}
 
 
 def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, dict[str, Any]]:
@@ -85,7 +87,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     build(BuildSettings("nh", 8, 22, "pendulum", None), nh_dir)
     build(BuildSettings("baseline", 30, 0, "pendulum", None), base_dir)
 
-    say(f"closed loops, interleaved ({steps} steps)")
+    say(f"closed loops, interleaved in pairs ({steps} steps)")
     # name -> (build, options on top of the controller's runtime defaults). "primal": the
     # primal-only warm start (the defaults warm-start the duals too); "mumps": IPOPT's MUMPS
     # instead of nhcodegen's KKT solver. Before/after of issue 6 in one run.
@@ -95,25 +97,38 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         "c_nh_mumps_primal": (nh_dir, {"linear_solver_mumps": 1, "warm_start": 0}),
         "c_baseline": (base_dir, {}), "c_baseline_primal": (base_dir, {"warm_start": 0}),
         "c_baseline_mumps": (base_dir, {"linear_solver_mumps": 1}),
+        # a control-grade tolerance (not the default): compared with the Python baseline at the same tol
+        "c_nh_tol6": (nh_dir, {"tol": 1e-6}),
     }
-    c_controllers = {}
+    # Each comparison runs as its own interleaved pair: a pair shares the machine's noise, and
+    # no third controller evicts the pair's code and data from the caches between its steps (in
+    # firmware a controller runs alone; 8 controllers interleaved made every C solve ~50 % slower).
+    # A controller's figures come from the first pair it is in.
+    pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"),
+             ("c_nh_mumps_primal", "c_nh_primal"), ("c_baseline_primal", "c_nh_primal"),
+             ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6")]
+    controllers: dict[str, Any] = {}
+    result["closed_loops"], result["ratios"] = {}, {}
     try:
         for name, (build_dir, options) in variants.items():
-            c_controllers[name] = CController(build_dir)
+            controllers[name] = CController(build_dir)
             for k, v in options.items():
-                if c_controllers[name].set_option(k, v) != 0:
+                if controllers[name].set_option(k, v) != 0:
                     raise RuntimeError(f"option {k} rejected")
-        py_base = PythonMPC(OCP(problem, OCPSpec("baseline", 30)))
-        runs = interleaved(problem, {**c_controllers, "python_baseline": py_base}, steps)
+        controllers["python_baseline"] = PythonMPC(OCP(problem, OCPSpec("baseline", 30)))
+        controllers["python_baseline_tol6"] = PythonMPC(OCP(problem, OCPSpec("baseline", 30), ipopt_options={"tol": 1e-6}))
+        for slow, fast in pairs:
+            runs = interleaved(problem, {slow: controllers[slow], fast: controllers[fast]}, steps)
+            for n, r in runs.items():
+                result["closed_loops"].setdefault(n, {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"],
+                                                      "cost": r["cost"], "feasible": r["feasible"], "steps": r["steps"],
+                                                      "measured_against": fast if n == slow else slow})
+            result["ratios"][f"{slow}_over_{fast}"] = _ratio(runs[slow]["ms"], runs[fast]["ms"])
     finally:
-        for c in c_controllers.values():
-            c.close()
-    result["closed_loops"] = {n: {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"], "cost": r["cost"],
-                                  "feasible": r["feasible"], "steps": r["steps"]} for n, r in runs.items()}
+        for c in controllers.values():
+            if isinstance(c, CController):
+                c.close()
     result["runtime_defaults"] = RUNTIME_DEFAULTS
-    pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
-             ("c_nh_mumps", "c_nh"), ("c_nh_mumps_primal", "c_nh"), ("c_baseline_mumps", "c_baseline")]
-    result["ratios"] = {f"{slow}_over_{fast}": _ratio(runs[slow]["ms"], runs[fast]["ms"]) for slow, fast in pairs}
 
     say("datagen throughput")
     from .dataset import DataSpec, build_c_engine, generate
@@ -159,10 +174,13 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
 def format_table(r: dict[str, Any]) -> str:
     m = r["machine"]
     lines = [f"machine: {m['cpu']}, {m['cores']} cores; IPOPT {m['ipopt']}; BLAS {m['blas']}", "",
-             f"{'closed loop (' + str(r['steps']) + ' steps)':<24}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}{'iters':>7}{'J':>11}  feasible"]
+             f"{'closed loop (' + str(r['steps']) + ' steps, ms)':<24}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}{'max>0':>9}"
+             f"{'iters':>7}{'J':>11}  feasible"]
     for name, c in r["closed_loops"].items():
         s = c["solve_ms"]
-        lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
+        lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{s['max_after_first']:>9.3f}"
+                     f"{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
+    lines.append("(max>0: the largest solve after the cold first one)")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
     t = r["training"]

@@ -104,7 +104,8 @@ class OCP:
         xs = [w[int(i[0]): int(i[-1]) + 1] for i in self.x_index]
         us = [w[int(i[0]): int(i[-1]) + 1] for i in self.u_index]
         step = problem.step_function()
-        Q, R, P = (ca.DM(a) for a in (problem.Q, problem.R, problem.P))
+        # sparse: structural zeros of the weights are skipped in every product and derivative
+        Q, R, P = (ca.sparsify(ca.DM(a)) for a in (problem.Q, problem.R, problem.P))
 
         f = 0
         g = [xs[0] - p]
