@@ -104,8 +104,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     # no third controller evicts the pair's code and data from the caches between its steps (in
     # firmware a controller runs alone; 8 controllers interleaved made every C solve ~50 % slower).
     # A controller's figures come from the first pair it is in.
-    pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"),
-             ("c_nh_mumps_primal", "c_nh_primal"), ("c_baseline_primal", "c_nh_primal"),
+    pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_mumps_primal", "c_nh"),  # the targets; before/after
+             ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
              ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6")]
     controllers: dict[str, Any] = {}
     result["closed_loops"], result["ratios"] = {}, {}
