@@ -148,9 +148,10 @@ private:
 
 }  // namespace
 
-// Debian's MUMPS (sequential build) keeps global state and is not thread-safe: every
-// IPOPT solve in the process takes this lock, so handles used from several threads give
-// the same results as sequential use (serialised, not parallel).
+// Debian's MUMPS (sequential build, still selectable) keeps global state and is not
+// thread-safe, and the KKT solver's pivot-order hint (nhmpc_kkt_set_order) is process-wide:
+// every IPOPT solve in the process takes this lock, so handles used from several threads
+// give the same results as sequential use (serialised, not parallel).
 static std::mutex solve_lock;
 
 struct nhmpc_ipopt {
@@ -307,7 +308,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
         if (!s->solved_once) {
             if (s->own_kkt_solver) announce_kkt_classes(s->nlp);
             status = s->app->OptimizeTNLP(s->tnlp);
-            // the sparsity never changes: later solves keep IPOPT's structures and MUMPS' analysis
+            // the sparsity never changes: later solves keep IPOPT's structures and the KKT analysis
             s->solved_once = s->app->Options()->SetStringValue("warm_start_same_structure", "yes");
         } else {
             status = s->app->ReOptimizeTNLP(s->tnlp);

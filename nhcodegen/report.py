@@ -55,7 +55,7 @@ def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
             s = int(re.search(r"mem_stacks_B=(\d+)", snap).group(1))
             heap, stack, total = max(heap, h + e), max(stack, s), max(total, h + e + s)
     return {"available": True, "steps": steps, "peak_heap_bytes": heap, "peak_stack_bytes": stack, "peak_total_bytes": total,
-            "note": "whole process running main_nhmpc: IPOPT/MUMPS allocate per solve; the controller handle is allocated once"}
+            "note": "whole process running main_nhmpc: IPOPT (and its linear solver) allocate per solve; the controller handle is allocated once"}
 
 
 def _summary_lines(stdout: str) -> dict[str, str]:
