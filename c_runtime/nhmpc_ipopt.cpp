@@ -168,19 +168,20 @@ namespace {
 
 // Rows of IPOPT's augmented system: free variables, then slacks, equality and inequality
 // multipliers (IPOPT 3.11 removes variables with equal bounds and splits g by g_l == g_u).
-void announce_kkt_classes(const nhmpc_nlp &nlp) {
+// Returns whether the generated pivot order has the augmented system's dimension.
+bool announce_kkt_classes(const nhmpc_nlp &nlp) {
     int n_x = 0, n_c = 0;
     for (int i = 0; i < nlp.n; ++i) n_x += nlp.x_l[i] != nlp.x_u[i];
     for (int j = 0; j < nlp.m; ++j) n_c += nlp.g_l[j] == nlp.g_u[j];
     nhmpc_kkt_set_classes(n_x, n_c, nlp.m - n_c);
     nhmpc_kkt_set_order(nlp.kkt_order, nlp.kkt_dim);
+    return nlp.kkt_order != nullptr && nlp.kkt_dim == n_x + 2 * (nlp.m - n_c) + n_c;
 }
 
 bool select_kkt_solver(nhmpc_ipopt *s, bool own) {
     Ipopt::SmartPtr<Ipopt::OptionsList> o = s->app->Options();
 #ifdef NHMPC_HAVE_KKT_SOLVER
-    if (own) {
-        LSL_setMA27(nhmpc_kkt_ma27ad, nhmpc_kkt_ma27bd, nhmpc_kkt_ma27cd, nhmpc_kkt_ma27id);
+    if (own) {  // LSL_setMA27 is called under the solve lock, before the first solve
         if (!(o->SetStringValue("linear_solver", "ma27") && o->SetStringValue("linear_system_scaling", "none") &&
               o->SetNumericValue("ma27_la_init_factor", 1.0) && o->SetNumericValue("ma27_liw_init_factor", 1.0)))
             return false;
@@ -306,7 +307,11 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
         s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
         s->app->Options()->SetNumericValue("mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
         if (!s->solved_once) {
-            if (s->own_kkt_solver) announce_kkt_classes(s->nlp);
+            // the generated pivot order must fit IPOPT's augmented system, else MUMPS
+            if (s->own_kkt_solver && !announce_kkt_classes(s->nlp)) select_kkt_solver(s, false);
+#ifdef NHMPC_HAVE_KKT_SOLVER
+            if (s->own_kkt_solver) LSL_setMA27(nhmpc_kkt_ma27ad, nhmpc_kkt_ma27bd, nhmpc_kkt_ma27cd, nhmpc_kkt_ma27id);
+#endif
             status = s->app->OptimizeTNLP(s->tnlp);
             // the sparsity never changes: later solves keep IPOPT's structures and the KKT analysis
             s->solved_once = s->app->Options()->SetStringValue("warm_start_same_structure", "yes");

@@ -179,11 +179,11 @@ static int order_min_degree(int n, const int *Ap, const int *Ai, const unsigned 
 }
 
 /* Elimination tree and column counts of L for P A P' (LDL's symbolic step). */
-static long symbolic(int n, const int *Ap, const int *Ai, const int *P, const int *Pinv, int *Parent, int *Lnz,
+static long long symbolic(int n, const int *Ap, const int *Ai, const int *P, const int *Pinv, int *Parent, int *Lnz,
                      int *Flag)
 {
     int k, p;
-    long total = 0;
+    long long total = 0;
     for (k = 0; k < n; ++k) {
         int kk = P[k];
         Parent[k] = -1;
@@ -203,8 +203,8 @@ static long symbolic(int n, const int *Ap, const int *Ai, const int *P, const in
 }
 
 /* Workspace sizes of the factorisation, from n, nz and nnz(L). */
-static long needed_liw(long n, long nz, long lnz) { return KKT_HEADER + n + (n + 1) + lnz + (n + 1) + 2 * nz + 2 * nz + 4 * n; }
-static long needed_la(long n, long nz, long lnz) { return nz + 2 * nz + lnz + 2 * n; }
+static long long needed_liw(long long n, long long nz, long long lnz) { return KKT_HEADER + n + (n + 1) + lnz + (n + 1) + 2 * nz + 2 * nz + 4 * n; }
+static long long needed_la(long long n, long long nz, long long lnz) { return nz + 2 * nz + lnz + 2 * n; }
 
 /* Common start of MA27AD/BD: clear INFO, reject negative sizes (MA27's IFLAG -1/-2). */
 static int sizes_valid(int n, int nz, int *info)
@@ -220,7 +220,7 @@ void nhmpc_kkt_ma27id(int *icntl, double *cntl)
     int i;
     for (i = 0; i < 30; ++i) icntl[i] = 0;
     for (i = 0; i < 5; ++i) cntl[i] = 0.0;
-    cntl[0] = 0.1; /* MA27's default pivot tolerance; unused: the order is static */
+    cntl[0] = 0.1; /* MA27's default pivot threshold; unused: the order is static, nothing is pivoted */
 }
 
 void nhmpc_kkt_ma27ad(int *n_, int *nz_, const int *irn, const int *icn, int *iw, int *liw, int *ikeep, int *iw1,
@@ -229,7 +229,7 @@ void nhmpc_kkt_ma27ad(int *n_, int *nz_, const int *irn, const int *icn, int *iw
     int n = *n_, nz = *nz_, i, ok = 1, out_of_range;
     int *Ap = NULL, *Ai = NULL, *next = NULL, *Pinv = NULL;
     unsigned char *candidate = NULL;
-    long lnz = 0, la, liw_needed;
+    long long lnz = 0, la, liw_needed;
     (void)iw, (void)liw, (void)iw1, (void)iflag, (void)icntl, (void)cntl; /* MA27's own workspaces and controls */
     *ops = 0.0;
     *nsteps = n > 0 ? n : 1; /* IPOPT sizes MA27CD's IW1 by NSTEPS: the solve's workspace */
@@ -278,7 +278,7 @@ void nhmpc_kkt_ma27bd(int *n_, int *nz_, const int *irn, const int *icn, double 
                       int *ikeep, int *nsteps, int *maxfrt, int *iw1, int *icntl, double *cntl, int *info)
 {
     int n = *n_, nz = *nz_, i, k, p, negative = 0;
-    long lnz = 0, need_iw, need_a;
+    long long lnz = 0, need_iw, need_a;
     int *P, *Lp, *Li, *Ap, *Ai, *map, *Pinv, *Flag, *Pattern, *Lrun;
     const int *Parent = ikeep + n, *Lnz = ikeep + 2 * n;
     double *Ax, *Lx, *D, *Y;
@@ -375,7 +375,7 @@ void nhmpc_kkt_ma27cd(int *n_, double *a, int *la, int *iw, int *liw, double *w,
                       int *nsteps, int *icntl, double *cntl)
 {
     int n = *n_, nz, j, p;
-    long lnz;
+    long long lnz;
     const int *P, *Lp, *Li;
     const double *Lx, *D;
     (void)la, (void)liw, (void)maxfrt, (void)iw1, (void)nsteps, (void)icntl, (void)cntl;
@@ -385,7 +385,7 @@ void nhmpc_kkt_ma27cd(int *n_, double *a, int *la, int *iw, int *liw, double *w,
     P = iw + KKT_HEADER;
     Lp = P + n;
     Li = Lp + n + 1;
-    Lx = a + nz + 2 * (long)nz;
+    Lx = a + nz + 2 * (long long)nz;
     D = Lx + lnz;
     for (j = 0; j < n; ++j) w[j] = rhs[P[j]];
     for (j = 0; j < n; ++j)

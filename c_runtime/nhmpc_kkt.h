@@ -13,10 +13,16 @@
  * up-looking LDL^T without pivoting. Inertia comes from the signs of D (Sylvester's law),
  * so IPOPT's inertia correction works unchanged. A pivot lost to cancellation (|d| below
  * 1e-14 of the terms that formed it) is reported as a singular matrix: IPOPT then
- * regularises (delta_w, delta_c) and factorises again, as it does with MA27.
+ * regularises (delta_w, delta_c) and factorises again, as it does with MA27. There is no
+ * growth test (MA27's threshold CNTL(1) is ignored): one at IPOPT's 1/ma27_pivtol made IPOPT
+ * regularise ordinary pendulum factorisations (3099 iterations instead of 705 on the swing-up);
+ * IPOPT's iterative refinement and residual checks catch an inaccurate solve. The generated controllers pass a
+ * stage-wise order that needs no pivoting when every variable without bounds has a positive
+ * weight; the code generator picks MUMPS where that is not so (codegen.kkt_solver_choice).
  *
- * State lives only in the arrays IPOPT passes (IKEEP, IW, A), as with MA27, so the solver
- * is reentrant. Not the whole of MA27: ICNTL/CNTL are ignored except as documented below. */
+ * The factorisation lives only in the arrays IPOPT passes (IKEEP, IW, A), as with MA27;
+ * the order hint and class hint below are process-wide, set by the adapter under its solve
+ * lock. LSL_setMA27 replaces "ma27" for every IPOPT user in the process. ICNTL is ignored. */
 #ifndef NHMPC_KKT_H
 #define NHMPC_KKT_H
 
@@ -25,9 +31,11 @@ extern "C" {
 #endif
 
 /* The classes of the rows of IPOPT's augmented system, in IPOPT's order: n_x primal
- * variables, n_d slacks, n_c equality multipliers, n_d inequality multipliers. Set
- * before the first solve of a problem (the ordering is computed once); without it (or if
- * the dimension does not match) every row is a pivot candidate from the start. */
+ * variables, n_d slacks, n_c equality multipliers, n_d inequality multipliers, for the
+ * minimum-degree fallback used when no order is given: without it (or if the dimension does
+ * not match) every row is a pivot candidate from the start. The fallback is weak (a multiplier
+ * filled by one shared variable can still meet a zero pivot, and IPOPT then regularises);
+ * the IPOPT adapter therefore uses MUMPS whenever the generated order does not fit. */
 void nhmpc_kkt_set_classes(int n_x, int n_c, int n_d);
 
 /* A pivot order for the next analysis, known from the problem's structure (the generated

@@ -122,4 +122,5 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"output": str(out_dir), "skipped": False, "input_hash": digest, "seconds": time.perf_counter() - t0,
-            "generate_seconds": t_gen, "artifacts": man["artifacts"]}
+            "generate_seconds": t_gen, "artifacts": man["artifacts"], "kkt_solver": man["ocp"]["kkt_solver"],
+            "kkt_solver_reason": man["ocp"]["kkt_solver_reason"]}

@@ -268,6 +268,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     else:
         sizes = ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in result["artifacts"].items())
         print(f"built {ctrl} controller (horizon {horizon}, tail {tail}) in {args.output} in {result['seconds']:.1f} s: {sizes}")
+        if result["kkt_solver"] != "nhcodegen":
+            print(f"note: KKT systems solved by MUMPS, not nhcodegen's solver: {result['kkt_solver_reason']}")
     return 0
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import __version__
 from .network import MLP
-from .ocp import OCP, X0_BOUND_TOL
+from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL
 
 C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
@@ -37,6 +37,37 @@ C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
 # swing-up at the same closed loop (J equal to 1e-9 relative); see README "Performance".
 RUNTIME_DEFAULTS = {"warm_start": 1, "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                     "warm_start_slack_bound_push": 1e-9, "warm_start_mu_init": 1e-6}
+
+
+def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
+    """Whether nhcodegen's KKT solver fits this OCP; if not, why (the controller then uses MUMPS).
+
+    The solver factorises in the stage-wise order without pivoting: a pivot is a variable's
+    Hessian diagonal plus its barrier term. Bounded variables always have a barrier term;
+    unbounded ones need positive weights (the stage, terminal and input weights restricted to
+    them positive definite), or a pivot can be exactly zero and IPOPT would regularise every
+    factorisation."""
+    if ocp.kkt_elimination_order().size == 0:
+        return False, "some variables have equal bounds (IPOPT removes them; the stage-wise pivot order does not apply)"
+    p = ocp.problem
+    terminal = p.P if ocp.spec.controller in ("baseline", "short", "phi_gamma") else p.Q
+    for name, weight, lb, ub, names in (("Q", p.Q, p.x_lb, p.x_ub, p.state_names),
+                                        ("terminal weight", terminal, p.x_lb, p.x_ub, p.state_names),
+                                        ("R", p.R, p.u_lb, p.u_ub, p.input_names)):
+        free = (np.asarray(lb) <= -IPOPT_INFINITY) & (np.asarray(ub) >= IPOPT_INFINITY)
+        if free.any():
+            block = np.asarray(weight)[np.ix_(free, free)]
+            if np.linalg.eigvalsh(block).min() <= 1e-12 * max(1.0, np.abs(block).max()):
+                unbounded = ", ".join(n for n, f in zip(names, free) if f)
+                return False, (f"{name} is not positive definite on the unbounded variables ({unbounded}): "
+                               "pivots could vanish without pivoting")
+    return True, ""
+
+
+def runtime_defaults(ocp: OCP) -> dict[str, float]:
+    """RUNTIME_DEFAULTS, plus MUMPS where nhcodegen's KKT solver does not fit (kkt_solver_choice)."""
+    own, _ = kkt_solver_choice(ocp)
+    return {**RUNTIME_DEFAULTS, **({} if own else {"linear_solver_mumps": 1})}
 # template -> output file; the table is the whole rendering step
 TEMPLATE_MAP = {
     "nhmpc.h.j2": "nhmpc.h",
@@ -202,7 +233,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
         "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
-        "runtime_defaults": [(name, c_double(value)) for name, value in RUNTIME_DEFAULTS.items()],
+        "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
     }
 
 
@@ -249,7 +280,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
     blob = {
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
-        "ipopt_options": ocp.ipopt_options, "runtime_defaults": RUNTIME_DEFAULTS, "target": settings.target,
+        "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
@@ -265,7 +296,8 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "input_hash": digest, "settings": settings.as_dict(),
         "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
-                "ipopt_options": ocp.ipopt_options, "runtime_defaults": RUNTIME_DEFAULTS},
+                "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
+                "kkt_solver": "nhcodegen" if kkt_solver_choice(ocp)[0] else "mumps", "kkt_solver_reason": kkt_solver_choice(ocp)[1]},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "train_command": network.metadata.get("train_command"),

@@ -87,7 +87,8 @@ class PythonEngine:
 
 
 class CEngine:
-    """Phi_gamma solved by its generated C controller (same shift warm start, in C)."""
+    """Phi_gamma solved by its generated C controller, with the controller's own warm start
+    (the shifted primal-dual solution; the Python engine shifts the primal only)."""
 
     def __init__(self, build_dir: str | Path):
         from .bind import CController

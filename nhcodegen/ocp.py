@@ -46,6 +46,7 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
 # x_init outside the state box by more than this (times max(1, |bound|)) is rejected
 # without a solve; less is IPOPT's own bound relaxation (bound_relax_factor 1e-8).
 X0_BOUND_TOL = 1e-6
+IPOPT_INFINITY = 1e19  # IPOPT's nlp_lower/upper_bound_inf: a bound beyond it is no bound
 
 
 def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:
@@ -192,13 +193,18 @@ class OCP:
             return [n_x + int(rank[j]), n_x + n_d + n_c + int(rank[j])]
 
         stage_rows = self.nx * (self.M + 1)  # x_0 - p, then the dynamics of each stage
-        order = [r for j in range(stage_rows, self.n_g) if not equality[j] for r in rows(j)]
+        tail = range(stage_rows, self.n_g)
+        # a row with both bounds infinite has a slack without barrier (zero diagonal): it waits
+        # for x_M, then its multiplier (filled by x_M) goes before its slack
+        free = (self.lbg <= -IPOPT_INFINITY) & (self.ubg >= IPOPT_INFINITY) & ~equality
+        order = [r for j in tail if not equality[j] and not free[j] for r in rows(j)]
         for k in range(self.M, -1, -1):
             if k < self.M:
                 order += [int(i) for i in self.u_index[k]]
             order += [int(i) for i in self.x_index[k]]
             if k == self.M:
-                order += [r for j in range(stage_rows, self.n_g) if equality[j] for r in rows(j)]
+                order += [r for j in tail if equality[j] for r in rows(j)]
+                order += [r for j in tail if free[j] for r in reversed(rows(j))]
             order += [r for j in range(self.nx * k, self.nx * (k + 1)) for r in rows(j)]
         order = np.array(order, dtype=int)
         assert sorted(order) == list(range(n_x + n_c + 2 * n_d)), "KKT order is not a permutation"

@@ -212,3 +212,47 @@ def test_dense_products_are_reordered_in_the_generated_code(nh_build):
     """The loop order of CasADi's dense product is rewritten (vectorisable); if CasADi's text changes, this says so."""
     text = (nh_build / "nhmpc_functions.c").read_text()
     assert codegen._DENSE_PRODUCT_CONTIGUOUS in text and codegen._DENSE_PRODUCT_STRIDED not in text
+
+
+def _unbounded_velocities(problem, **changes):
+    import dataclasses
+    import math
+
+    lb, ub = problem.x_lb.copy(), problem.x_ub.copy()
+    lb[2:], ub[2:] = -math.inf, math.inf
+    return dataclasses.replace(problem, x_lb=lb, x_ub=ub, **changes)
+
+
+def test_kkt_solver_choice_falls_back_to_mumps_where_pivots_could_vanish(pendulum):
+    """Unbounded states without weight would give zero pivots in the static order: those builds use MUMPS."""
+    from nhcodegen.ocp import OCP, OCPSpec
+
+    assert codegen.kkt_solver_choice(OCP(pendulum, OCPSpec("baseline", 30))) == (True, "")
+    weighted = _unbounded_velocities(pendulum)
+    assert codegen.kkt_solver_choice(OCP(weighted, OCPSpec("baseline", 30)))[0]
+    unweighted = _unbounded_velocities(pendulum, Q=np.diag([1.0, 1.0, 0.0, 0.0]))
+    own, reason = codegen.kkt_solver_choice(OCP(unweighted, OCPSpec("baseline", 30)))
+    assert not own and "v, omega" in reason
+    assert codegen.runtime_defaults(OCP(unweighted, OCPSpec("baseline", 30)))["linear_solver_mumps"] == 1
+    assert "linear_solver_mumps" not in codegen.runtime_defaults(OCP(pendulum, OCPSpec("baseline", 30)))
+
+
+def test_kkt_order_puts_unbounded_tail_rows_after_x_M(pendulum):
+    """A tail row with both bounds infinite has a slack without barrier: its multiplier, then its slack, after x_M."""
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, OCPSpec
+
+    ocp = OCP(_unbounded_velocities(pendulum), OCPSpec("nh", 8, 22), network=controller_network(pendulum, "nh", 8, 22, None))
+    order = ocp.kkt_elimination_order()
+    position = np.empty_like(order)
+    position[order] = np.arange(order.size)
+    equality = ocp.lbg == ocp.ubg
+    n_c, n_d = int(equality.sum()), int((~equality).sum())
+    free = (ocp.lbg <= -1e19) & (ocp.ubg >= 1e19)
+    rank = np.cumsum(~equality) - 1
+    x_M = position[ocp.x_index[ocp.M]].max()
+    for j in np.flatnonzero(free):
+        slack, multiplier = ocp.n_w + rank[j], ocp.n_w + n_d + n_c + rank[j]
+        assert x_M < position[multiplier] < position[slack]
+    bounded = np.flatnonzero(~equality & ~free)
+    assert all(position[ocp.n_w + rank[j]] < x_M for j in bounded)
