@@ -256,3 +256,45 @@ def test_kkt_order_puts_unbounded_tail_rows_after_x_M(pendulum):
         assert x_M < position[multiplier] < position[slack]
     bounded = np.flatnonzero(~equality & ~free)
     assert all(position[ocp.n_w + rank[j]] < x_M for j in bounded)
+
+
+FIXED_STATE_MODEL = '''
+import math
+import casadi as ca
+from nhcodegen import Problem
+
+
+def dynamics(x, u):  # a torque pendulum whose third state is a constant gain (bounds [1, 1])
+    return ca.vertcat(x[1], 9.81 * ca.sin(x[0]) - 0.1 * x[1] + x[2] * u[0], 0)
+
+
+def problem():
+    return Problem(name="fixed_gain", state_names=("theta", "omega", "gain"), input_names=("torque",),
+                   dynamics=dynamics, ts=0.05, substeps=2, Q=[1.0, 0.01, 0.0], R=[0.001],
+                   x_lb=[-4 * math.pi, -8.0, 1.0], x_ub=[4 * math.pi, 8.0, 1.0], u_lb=[-4.0], u_ub=[4.0],
+                   x_init=[math.pi, 0.0, 1.0], horizon=60, short_horizon=15, steps=120)
+'''
+
+
+def test_fixed_variables_build_on_mumps_and_match_python(tmp_path):
+    """Equal bounds: IPOPT removes those variables, the stage-wise order does not apply; the build says so,
+    the controller uses MUMPS (also when asked for nhcodegen's solver) and matches the Python loop."""
+    from nhcodegen.bind import CController
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.problem import load_problem
+    from nhcodegen.simulate import run_closed_loop
+
+    model = tmp_path / "fixed_gain.py"
+    model.write_text(FIXED_STATE_MODEL)
+    out = tmp_path / "b"
+    proc = run_cli("build", "--problem", model, "--controller", "baseline", "--horizon", 40, "--tail", 0, "-o", out, check=True)
+    assert "MUMPS" in proc.stdout and "equal bounds" in proc.stdout
+    problem = load_problem(str(model))
+    py = run_closed_loop(problem, PythonMPC(OCP(problem, OCPSpec("baseline", 40))), steps=60)
+    for own in (False, True):
+        with CController(out) as c:
+            if own:
+                assert c.set_option("linear_solver_mumps", 0) == 0  # the adapter still falls back: the order does not fit
+            loop = run_closed_loop(problem, c, steps=60)
+        assert loop.feasible == py.feasible and abs(loop.cost - py.cost) < 1e-6 * py.cost, own
