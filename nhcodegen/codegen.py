@@ -290,6 +290,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
 
 def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str, out_dir: Path,
              files: list[str]) -> dict[str, Any]:
+    own_kkt, kkt_reason = kkt_solver_choice(ocp)
     p = ocp.problem
     return {
         "generator": "nhcodegen", "generator_version": __version__, "casadi_version": ca.__version__,
@@ -297,7 +298,7 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
                 "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
-                "kkt_solver": "nhcodegen" if kkt_solver_choice(ocp)[0] else "mumps", "kkt_solver_reason": kkt_solver_choice(ocp)[1]},
+                "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "train_command": network.metadata.get("train_command"),

@@ -40,3 +40,13 @@ compile_build() { # driver.c [driver flags...]
     done
     for p in "${pids[@]}"; do wait "$p" || return 1; done
 }
+
+# link_build TOOL BIN [FLAGS...]: link the objects of compile_build into BIN with $CXX (the
+# IPOPT adapter is C++) and report "TOOL: built BIN in S s" (S counted from the caller's t0).
+link_build() {
+    local tool="$1" bin="$2"
+    shift 2
+    rm -f "$bin"
+    "$CXX" "$@" "${objs[@]}" -lipopt -lm -o "$bin" || { echo "$tool: link failed" >&2; return 1; }
+    echo "$tool: built $bin in $(( $(date +%s) - t0 )) s"
+}

@@ -63,9 +63,7 @@ t0=$(date +%s)
 . "$HERE/compile_build.sh"
 compile_build "$HERE/fuzz_nhmpc.c" -D_POSIX_C_SOURCE=200809L -Wall -Wextra -include "$BOX" \
     || { echo "run_fuzz: compilation failed" >&2; exit 2; }
-rm -f "$BIN"
-"$CLANGXX" "${SAN[@]}" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_fuzz: link failed" >&2; exit 2; }
-echo "run_fuzz: built $BIN in $(( $(date +%s) - t0 )) s"
+link_build run_fuzz "$BIN" "${SAN[@]}" || exit 2
 
 # ---- sanitizer settings -----------------------------------------------------------------
 export ASAN_OPTIONS="detect_leaks=1:abort_on_error=0:allocator_may_return_null=1${ASAN_OPTIONS:+:$ASAN_OPTIONS}"

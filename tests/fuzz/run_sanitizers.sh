@@ -37,9 +37,7 @@ t0=$(date +%s)
 . "$HERE/compile_build.sh"
 compile_build "$REPO/examples/firmware/firmware_pendulum.c" || { echo "run_sanitizers: compilation failed" >&2; exit 2; }
 BIN="$OUT/firmware_pendulum_asan"
-rm -f "$BIN"
-"$CXX" "${SAN[@]}" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_sanitizers: link failed" >&2; exit 2; }
-echo "run_sanitizers: built $BIN in $(( $(date +%s) - t0 )) s"
+link_build run_sanitizers "$BIN" "${SAN[@]}" || exit 2
 
 export ASAN_OPTIONS="detect_leaks=1:abort_on_error=0:strict_string_checks=1:detect_stack_use_after_return=1:check_initialization_order=1${ASAN_OPTIONS:+:$ASAN_OPTIONS}"
 export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1${UBSAN_OPTIONS:+:$UBSAN_OPTIONS}"

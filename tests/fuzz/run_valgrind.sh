@@ -39,9 +39,7 @@ t0=$(date +%s)
 . "$HERE/compile_build.sh"
 compile_build "$HERE/leak_driver.c" || { echo "run_valgrind: compilation failed" >&2; exit 2; }
 BIN="$OUT/leak_driver"
-rm -f "$BIN"
-"$CXX" "${objs[@]}" -lipopt -lm -o "$BIN" || { echo "run_valgrind: link failed" >&2; exit 2; }
-echo "run_valgrind: built $BIN in $(( $(date +%s) - t0 )) s"
+link_build run_valgrind "$BIN" || exit 2
 
 t0=$(date +%s)
 valgrind --tool=memcheck --leak-check=full --show-leak-kinds=definite,indirect,possible \
