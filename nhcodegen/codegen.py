@@ -24,19 +24,15 @@ import casadi as ca
 import jinja2
 import numpy as np
 
-from . import __version__
+from . import __version__, options
 from .network import MLP
 from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL
 
 C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
-# Options every generated controller starts with (nhmpc_set_option names): warm start from
-# the last primal-dual solution with small pushes and a small barrier for those solves (cold
-# solves keep IPOPT's mu_init). Half the IPOPT iterations of a primal warm start on the
-# swing-up at the same closed loop (J equal to 1e-9 relative); see README "Performance".
-RUNTIME_DEFAULTS = {"warm_start": 1, "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
-                    "warm_start_slack_bound_push": 1e-9, "warm_start_mu_init": 1e-6}
+# Options every generated controller starts with (nhmpc_set_option names; see options.py).
+RUNTIME_DEFAULTS = options.defaults()
 
 
 def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
@@ -202,9 +198,9 @@ def _environment() -> jinja2.Environment:
                               trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True, autoescape=False)
 
 
-def ipopt_option_rows(options: dict[str, Any]) -> list[tuple[str, str, str]]:
+def ipopt_option_rows(ipopt_options: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows = []  # print_level 0 and sb are set by the adapter before IPOPT initialises
-    for name, value in sorted(options.items()):
+    for name, value in sorted(ipopt_options.items()):
         if isinstance(value, bool) or isinstance(value, str):
             rows.append((name, "str", json.dumps(value if isinstance(value, str) else ("yes" if value else "no"))))
         elif isinstance(value, (int, np.integer)):
@@ -234,6 +230,8 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
+        "options": [{"name": o.name, "check": o.c_check("value"), "apply": o.apply, "range": o.range_text(),
+                     "doc": o.doc} for o in options.RUNTIME_OPTIONS],
     }
 
 
@@ -281,6 +279,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
         "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
+        "runtime_options": [o.as_dict() for o in options.RUNTIME_OPTIONS],
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
@@ -298,7 +297,8 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
                 "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
-                "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason},
+                "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason,
+                "runtime_options": [o.as_dict() for o in options.RUNTIME_OPTIONS]},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "train_command": network.metadata.get("train_command"),

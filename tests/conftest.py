@@ -40,3 +40,11 @@ def nh_build(tmp_path_factory):
     out = tmp_path_factory.mktemp("builds") / "nh"
     run_cli("build", "--horizon", 8, "--tail", 22, "-o", out, check=True)
     return out
+
+
+@pytest.fixture(scope="session")
+def short_build(tmp_path_factory):
+    """The short M = 8 controller: the cheapest build, with the same C API."""
+    out = tmp_path_factory.mktemp("builds") / "short"
+    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
+    return out

@@ -12,13 +12,6 @@ from conftest import run_cli
 from nhcodegen.bind import CController
 
 
-@pytest.fixture(scope="module")
-def short_build(tmp_path_factory):
-    out = tmp_path_factory.mktemp("builds") / "short"
-    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
-    return out
-
-
 def test_two_controllers_in_one_process(nh_build, short_build, pendulum):
     with CController(nh_build) as a, CController(short_build) as b, CController(nh_build) as a2:
         assert a.module is a2.module and a.module is not b.module
@@ -74,10 +67,39 @@ def test_status_passthrough_max_iter(short_build, pendulum):
 
 
 @pytest.mark.parametrize("name, value", [("max_iter", -1), ("max_iter", 2.5), ("tol", 0.0), ("tol", math.nan),
-                                         ("no_such_option", 1.0), ("warm_start", 2), ("max_cpu_time", -1.0)])
+                                         ("no_such_option", 1.0), ("warm_start", 2), ("max_cpu_time", -1.0),
+                                         ("linear_solver_mumps", 4.78e-299), ("bound_frac", 0.6)])
 def test_invalid_options_rejected(short_build, name, value):
     with CController(short_build) as c:
         assert c.set_option(name, value) == 23  # NHMPC_INVALID_OPTION
+
+
+def _edge_values(option):
+    """Values on and around the edges of an option's range, and a few inside and far outside."""
+    lo, hi = option.low, option.high
+    values = [lo, hi, np.nextafter(lo, -math.inf), np.nextafter(hi, math.inf), (lo + hi) / 2, lo + 0.5,
+              5e-324, -5e-324, 4.78e-299, 1.0, 0.5, 2.0, 1e-9, 1e30, -1.0, math.inf, -math.inf, math.nan]
+    if option.integer:
+        values += [lo + 1, hi - 1, lo + 0.25]
+    return values
+
+
+def test_every_option_follows_the_table(short_build):
+    """The C dispatch accepts exactly what nhcodegen.options says, option by option and edge by edge."""
+    from nhcodegen.options import RUNTIME_OPTIONS
+
+    with CController(short_build) as c:
+        for option in RUNTIME_OPTIONS:
+            outcomes = set()
+            for value in _edge_values(option):
+                status = c.set_option(option.name, float(value))
+                assert status == (0 if option.accepts(value) else 23), (option.name, value, status)
+                outcomes.add(status)
+            assert outcomes == {0, 23}, (option.name, outcomes)  # both sides of the range were tried
+            assert c.set_option(option.name.upper(), 1.0) == 23
+    with CController(short_build) as c:  # a fresh handle: the runtime defaults of the manifest are the table's
+        for name, value in c.manifest["ocp"]["runtime_defaults"].items():
+            assert c.set_option(name, value) == 0
 
 
 def test_dual_warm_start_same_loop_fewer_iterations(short_build, pendulum):

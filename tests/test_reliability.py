@@ -1,7 +1,9 @@
 """Reliability of the generated C controller under hostile input (tests/fuzz/).
 
 (a) libFuzzer + ASan + UBSan over the public API (tests/fuzz/fuzz_nhmpc.c): the committed
-    regression corpus is replayed, then ~20 s of fuzzing; 0 crashes.
+    regression corpus is replayed, then FUZZ_RUNS executions from the fixed FUZZ_SEED (the
+    same inputs on every run and any load: tests/fuzz/run_fuzz.sh --seed); 0 crashes.
+    Open-ended fuzzing (time-boxed, its own seed) is the script alone: tests/fuzz/README.md.
 (b) The firmware example's 250-step swing-up built with -fsanitize=address,undefined runs
     clean (no ASan/UBSan/LSan report) and swings up (exit code 0).
 (c) valgrind memcheck over a reduced leak_driver run (200 solves, 20 init/free cycles):
@@ -18,17 +20,13 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, run_cli
+from conftest import REPO
 
 FUZZ = REPO / "tests" / "fuzz"
 
 
-@pytest.fixture(scope="module")
-def short_build(tmp_path_factory):
-    """The short M = 8 controller (the cheapest build; the API is the same)."""
-    out = tmp_path_factory.mktemp("builds") / "short"
-    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
-    return out
+FUZZ_SEED = 20261215
+FUZZ_RUNS = 120
 
 
 def _run(cmd, timeout, env=None):
@@ -58,12 +56,15 @@ def test_fuzz_api_and_replay_corpus(short_build, tmp_path):
     corpus = sorted(p for p in (FUZZ / "corpus").iterdir() if p.is_file())
     assert 10 <= len(corpus) <= 60, "the regression corpus is a few dozen small files"
     assert sum(p.stat().st_size for p in corpus) < 200_000
-    proc, out = _run(["bash", FUZZ / "run_fuzz.sh", short_build, 20, tmp_path / "corpus"], timeout=240,
-                     env={"FUZZ_OUT": str(tmp_path / "out")})
+    print(f"fuzz seed {FUZZ_SEED}, {FUZZ_RUNS} executions (rerun: tests/fuzz/run_fuzz.sh BUILD --seed {FUZZ_SEED} "
+          f"--runs {FUZZ_RUNS})")
+    proc, out = _run(["bash", FUZZ / "run_fuzz.sh", short_build, "--seed", FUZZ_SEED, "--runs", FUZZ_RUNS,
+                      tmp_path / "corpus"], timeout=600, env={"FUZZ_OUT": str(tmp_path / "out")})
     assert proc.returncode == 0, out
     assert int(_figure(out, "replayed")) == len(corpus)
     assert int(_figure(out, "crashes")) == 0, out
-    assert int(_figure(out, "executions")) > 0, out
+    assert int(_figure(out, "seed")) == FUZZ_SEED, out
+    assert int(_figure(out, "executions")) == FUZZ_RUNS, out
     assert not list((tmp_path / "out" / "artifacts").iterdir()), out
 
 

@@ -1,34 +1,53 @@
 #!/usr/bin/env bash
 # Fuzz a generated controller: compile tests/fuzz/fuzz_nhmpc.c with the build's generated
 # sources under -fsanitize=fuzzer,address,undefined, replay the committed regression
-# corpus (tests/fuzz/corpus/), then fuzz for SECONDS.
+# corpus (tests/fuzz/corpus/), then fuzz.
 #
-#   tests/fuzz/run_fuzz.sh BUILD_DIR SECONDS [CORPUS_DIR]
+#   tests/fuzz/run_fuzz.sh BUILD_DIR SECONDS [CORPUS_DIR]          open-ended: fuzz for SECONDS
+#   tests/fuzz/run_fuzz.sh BUILD_DIR --seed S --runs N [CORPUS_DIR] reproducible: N executions
 #
 # BUILD_DIR   a directory made by `nhcodegen build` (nhmpc.c, nhmpc_functions.c, ...)
-# SECONDS     fuzzing time (libFuzzer -max_total_time); 0 = replay the corpus only
+# SECONDS     fuzzing time (libFuzzer -max_total_time, its own random seed); 0 = replay only
+# --seed S --runs N  libFuzzer -seed=S -runs=N, with the harness built FUZZ_DETERMINISTIC (no
+#             time limit decides an outcome): the same seed and corpus give the same run,
+#             byte for byte, however loaded the machine is (what the test suite runs)
 # CORPUS_DIR  writable working corpus (default: a fresh directory under the output
 #             directory); new inputs go there, the committed corpus is only read
 #
 # Environment: FUZZ_OUT (output directory, default BUILD_DIR/fuzz), CLANG/CLANGXX (clang/clang++),
-# FUZZ_ARGS (extra libFuzzer flags). Prints "executions N", "seconds S", "crashes K" and
-# exits 1 if the replay or the fuzzing found a crash (the input is saved as
+# FUZZ_ARGS (extra libFuzzer flags). Prints "seed S", "executions N", "seconds S", "crashes K"
+# and exits 1 if the replay or the fuzzing found a crash (the input is saved as
 # FUZZ_OUT/artifacts/crash-*, leak-*, timeout-* or oom-*), 2 on a usage or build error.
 set -uo pipefail
 
-if [ $# -lt 2 ]; then
-    echo "usage: $0 BUILD_DIR SECONDS [CORPUS_DIR]" >&2
+usage() {
+    echo "usage: $0 BUILD_DIR SECONDS [CORPUS_DIR]  or  $0 BUILD_DIR --seed S --runs N [CORPUS_DIR]" >&2
     exit 2
-fi
+}
+[ $# -ge 2 ] || usage
 HERE="$(cd "$(dirname "$0")" && pwd)"
 BUILD="$(cd "$1" && pwd)" || exit 2
-SECONDS_TO_FUZZ="$2"
+shift
+SEED=""
+RUNS=""
+SECONDS_TO_FUZZ=0
+if [ "$1" = "--seed" ]; then
+    [ $# -ge 4 ] && [ "$3" = "--runs" ] || usage
+    SEED="$2"
+    RUNS="$4"
+    [[ "$SEED" =~ ^[0-9]+$ && "$RUNS" =~ ^[0-9]+$ ]] || usage
+    shift 4
+else
+    SECONDS_TO_FUZZ="$1"
+    [[ "$SECONDS_TO_FUZZ" =~ ^[0-9]+$ ]] || usage
+    shift
+fi
 OUT="${FUZZ_OUT:-$BUILD/fuzz}"
 CLANG="${CLANG:-clang}"
 CLANGXX="${CLANGXX:-clang++}"
 mkdir -p "$OUT/obj" "$OUT/artifacts" || exit 2
 OUT="$(cd "$OUT" && pwd)"
-CORPUS="${3:-$OUT/corpus}"
+CORPUS="${1:-$OUT/corpus}"
 mkdir -p "$CORPUS" || exit 2
 for f in nhmpc.c nhmpc_functions.c nhmpc.h nhmpc_functions.h; do
     [ -f "$BUILD/$f" ] || { echo "run_fuzz: $BUILD/$f missing (not an nhcodegen build directory?)" >&2; exit 2; }
@@ -40,17 +59,24 @@ SAN=(-fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -fno-omit-fra
 BIN="$OUT/fuzz_nhmpc"
 now_ms() { echo $(( $(date +%s%N) / 1000000 )); }
 secs() { printf '%d.%01d' $(( $1 / 1000 )) $(( ($1 % 1000) / 100 )); }
-# the build's state and input boxes (manifest.json) for the harness' checks
+# the build's state and input boxes and its runtime option table (manifest.json, rendered from
+# nhcodegen/options.py like the C dispatch itself) for the harness' oracle
 BOX="$OUT/obj/fuzz_box.h"
-python3 - "$BUILD/manifest.json" "$BOX.new" <<'EOF' || { echo "run_fuzz: cannot read $BUILD/manifest.json" >&2; exit 2; }
+python3 - "$BUILD/manifest.json" "$BOX.new" "$SEED" <<'EOF' || { echo "run_fuzz: cannot read $BUILD/manifest.json" >&2; exit 2; }
 import json, math, sys
-p = json.load(open(sys.argv[1]))["problem"]
+manifest = json.load(open(sys.argv[1]))
+p = manifest["problem"]
 def c(v):
     return "{" + ", ".join("INFINITY" if x == math.inf else "-INFINITY" if x == -math.inf else repr(float(x)) for x in v) + "}"
+rows = [f'{{"{o["name"]}", {float(o["low"])!r}, {float(o["high"])!r}, {int(o["low_open"])}, {int(o["integer"])}}}'
+        for o in manifest["ocp"]["runtime_options"]]
 with open(sys.argv[2], "w") as f:
-    f.write("/* the build's boxes, from manifest.json */\n#include <math.h>\n")
+    f.write("/* the build's boxes and runtime options, from manifest.json */\n#include <math.h>\n")
     for k in ("x_lb", "x_ub", "u_lb", "u_ub"):
         f.write(f"#define FUZZ_{k.upper()} {c(p[k])}\n")
+    f.write("#define FUZZ_OPTIONS { \\\n    " + ", \\\n    ".join(rows) + " }\n")
+    if sys.argv[3]:
+        f.write("#define FUZZ_DETERMINISTIC 1\n")
 EOF
 if cmp -s "$BOX.new" "$BOX"; then rm -f "$BOX.new"; else mv "$BOX.new" "$BOX"; rm -f "$OUT/obj/fuzz_nhmpc.o"; fi
 FLAGS=("${SAN[@]}" -I "$BUILD" -I /usr/include/coin)
@@ -92,10 +118,15 @@ echo "replayed $replayed"
 # ---- fuzz ---------------------------------------------------------------------------------
 execs=0
 elapsed_ms=0
-if [ "$SECONDS_TO_FUZZ" -gt 0 ] && [ "$crashes" -eq 0 ]; then
+if { [ "$SECONDS_TO_FUZZ" -gt 0 ] || [ -n "$RUNS" ]; } && [ "$crashes" -eq 0 ]; then
+    if [ -n "$RUNS" ]; then
+        BUDGET=(-seed="$SEED" -runs="$RUNS")
+    else
+        BUDGET=(-max_total_time="$SECONDS_TO_FUZZ")
+    fi
     before=$(find "$OUT/artifacts" -type f | wc -l)
     t0=$(now_ms)
-    "$BIN" "${COMMON[@]}" -max_total_time="$SECONDS_TO_FUZZ" -print_final_stats=1 -len_control=50 \
+    "$BIN" "${COMMON[@]}" "${BUDGET[@]}" -print_final_stats=1 -len_control=50 \
         "${EXTRA[@]}" "$CORPUS" "$HERE/corpus" >"$OUT/fuzz.log" 2>&1
     rc=$?
     elapsed_ms=$(( $(now_ms) - t0 ))
@@ -109,6 +140,8 @@ if [ "$SECONDS_TO_FUZZ" -gt 0 ] && [ "$crashes" -eq 0 ]; then
         grep -E 'ERROR|CHECK|runtime error|SUMMARY|Test unit written|#[0-9]+ 0x' "$OUT/fuzz.log" | head -40 >&2
     fi
     tail -12 "$OUT/fuzz.log" | grep -E '^(#[0-9]+|stat::)' || true
+    # the seed libFuzzer used (its own pick when none was given): rerun with --seed to reproduce
+    echo "seed $(sed -n 's/^INFO: Seed: *//p' "$OUT/fuzz.log" | head -1)"
 fi
 echo "executions ${execs:-0}"
 echo "seconds $(secs "$elapsed_ms")"

@@ -1,0 +1,161 @@
+"""The runtime options of a generated controller: one table, the single source of truth.
+
+Every place that must agree on an option reads it from :data:`RUNTIME_OPTIONS`: the C
+dispatch of ``nhmpc_set_option`` and its documentation in the generated header (both
+rendered from this table), the build manifest (which carries the table, so tools that
+only see a build directory, such as the fuzz harness's oracle, derive from it), the
+defaults every controller starts with, and the Python twin (:class:`PythonMPC` with the
+primal-dual warm start uses the same pushes and barrier as the C controller).
+
+The order of the table is part of the fuzz corpus' byte format (an option is picked by
+its index): append new options at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+# What nhmpc_set_option does with an accepted value (a C helper in templates/nhmpc.c.j2).
+APPLY_IPOPT_INT = "ipopt_int"        # IPOPT integer option of the same name
+APPLY_IPOPT_NUM = "ipopt_num"        # IPOPT numeric option of the same name
+APPLY_WARM_START = "warm_start"      # the controller's own: warm-start the duals or not
+APPLY_WARM_MU = "warm_mu"            # the adapter: mu_init of solves that start from the last duals
+APPLY_KKT_SOLVER = "kkt_solver"      # the adapter: MUMPS (1) or nhcodegen's KKT solver (0)
+APPLY_CPU_TIME = "cpu_time"          # the adapter: per-solve limit in process CPU time
+APPLY_WALL_TIME = "wall_time"        # the adapter: per-solve limit in wall-clock time
+_APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
+          APPLY_WALL_TIME)
+
+POSITIVE_MAX = 1e20  # the largest value a positive real option accepts
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeOption:
+    """One option of ``nhmpc_set_option(s, name, value)``.
+
+    Accepted values: finite, ``low <= value <= high`` (``low < value`` when ``low_open``),
+    integral when ``integer``. ``default``: the value every controller starts with, or
+    None for IPOPT's own default (or the OCP's IPOPT options, for ``tol`` and ``max_iter``).
+    """
+
+    name: str
+    low: float
+    high: float
+    apply: str
+    doc: str
+    low_open: bool = False
+    integer: bool = False
+    default: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.apply not in _APPLY:
+            raise ValueError(f"option {self.name}: unknown apply {self.apply!r}")
+        if not self.low <= self.high:
+            raise ValueError(f"option {self.name}: empty range")
+        if self.default is not None and not self.accepts(self.default):
+            raise ValueError(f"option {self.name}: default {self.default} outside its own range")
+
+    @property
+    def is_switch(self) -> bool:
+        return self.integer and self.low == 0 and self.high == 1
+
+    def accepts(self, value: float) -> bool:
+        """Whether the C controller accepts ``value`` (the same rule as its generated check)."""
+        value = float(value)
+        if not math.isfinite(value) or value > self.high:
+            return False
+        if value < self.low or (self.low_open and value == self.low):
+            return False
+        return not self.integer or value == math.floor(value)
+
+    def range_text(self) -> str:
+        if self.is_switch:
+            return "0 or 1"
+        if self.integer:
+            return f"integer in [{self.low:g}, {self.high:g}]"
+        return f"{'(' if self.low_open else '['}{self.low:g}, {self.high:g}]"
+
+    def c_check(self, var: str = "value") -> str:
+        """A C expression that is true exactly when ``accepts`` is (``var`` is already finite)."""
+        low = f"{var} {'>' if self.low_open else '>='} {_c_literal(self.low)}"
+        check = f"{low} && {var} <= {_c_literal(self.high)}"
+        return f"{check} && {var} == floor({var})" if self.integer else check
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _c_literal(v: float) -> str:
+    text = repr(float(v))
+    return text if any(c in text for c in ".en") else text + ".0"
+
+
+def _positive(name: str, doc: str, apply: str = APPLY_IPOPT_NUM, default: float | None = None) -> RuntimeOption:
+    return RuntimeOption(name, 0.0, POSITIVE_MAX, apply, doc, low_open=True, default=default)
+
+
+def _fraction(name: str, doc: str) -> RuntimeOption:  # IPOPT accepts (0, 0.5] only
+    return RuntimeOption(name, 0.0, 0.5, APPLY_IPOPT_NUM, doc, low_open=True)
+
+
+# The dual warm start with small pushes and a small barrier for the solves that start from
+# the last duals (cold solves keep IPOPT's mu_init): about half the IPOPT iterations of a
+# primal warm start at the same closed loop (README, "Performance").
+WARM_PUSH = 1e-9
+WARM_MU_INIT = 1e-6
+
+RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
+    RuntimeOption("max_iter", 0, 1e8, APPLY_IPOPT_INT, "IPOPT iterations per solve", integer=True),
+    _positive("max_cpu_time", "limit of one solve in process CPU time [s], checked at every IPOPT iteration", APPLY_CPU_TIME),
+    _positive("tol", "IPOPT's convergence tolerance"),
+    _positive("acceptable_tol", "IPOPT's acceptable tolerance"),
+    _positive("constr_viol_tol", "IPOPT's tolerance on the constraint violation"),
+    _positive("mu_init", "initial barrier parameter of the solves from scratch"),
+    RuntimeOption("warm_start", 0, 1, APPLY_WARM_START, "1: warm-start from the last primal-dual solution (shifted one "
+                  "stage); 0: primal only", integer=True, default=1),
+    RuntimeOption("print_level", 0, 12, APPLY_IPOPT_INT, "IPOPT's console output (0: silent)", integer=True),
+    _positive("max_wall_time", "limit of one solve in wall-clock time [s], checked at every IPOPT iteration", APPLY_WALL_TIME),
+    _positive("warm_start_bound_push", "IPOPT's warm-start push of the primal variables from their bounds", default=WARM_PUSH),
+    _positive("warm_start_mult_bound_push", "IPOPT's warm-start push of the bound multipliers", default=WARM_PUSH),
+    _positive("warm_start_slack_bound_push", "IPOPT's warm-start push of the slacks", default=WARM_PUSH),
+    _fraction("warm_start_bound_frac", "IPOPT's warm-start push, relative to the bound interval"),
+    _fraction("warm_start_slack_bound_frac", "IPOPT's warm-start push of the slacks, relative"),
+    _positive("bound_push", "IPOPT's push of a cold start from the bounds"),
+    _fraction("bound_frac", "IPOPT's push of a cold start, relative to the bound interval"),
+    RuntimeOption("linear_solver_mumps", 0, 1, APPLY_KKT_SOLVER, "0: nhcodegen's sparse LDL^T of the KKT systems; "
+                  "1: IPOPT's MUMPS (set before the first solve, or the next solve re-analyses)", integer=True),
+    _positive("warm_start_mu_init", "initial barrier parameter of the solves that start from the last duals",
+              APPLY_WARM_MU, default=WARM_MU_INIT),
+)
+
+BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}
+
+
+def defaults() -> dict[str, float]:
+    """The options every controller starts with (in table order)."""
+    return {o.name: o.default for o in RUNTIME_OPTIONS if o.default is not None}
+
+
+def ipopt_warm_start_options() -> dict[str, Any]:
+    """IPOPT options of a solve that starts from the last duals, as the C controller makes it:
+    the table's IPOPT defaults (the pushes) and its warm barrier as mu_init."""
+    out: dict[str, Any] = {"warm_start_init_point": "yes"}
+    for o in RUNTIME_OPTIONS:
+        if o.default is None:
+            continue
+        if o.apply == APPLY_IPOPT_NUM:
+            out[o.name] = o.default
+        elif o.apply == APPLY_WARM_MU:
+            out["mu_init"] = o.default
+    return out
+
+
+def check(name: str, value: float) -> None:
+    """Raise ValueError unless ``name`` is an option and accepts ``value``."""
+    option = BY_NAME.get(name)
+    if option is None:
+        raise ValueError(f"runtime option {name!r}: unknown; options: {', '.join(BY_NAME)}")
+    if not option.accepts(value):
+        raise ValueError(f"runtime option {name} = {value!r}: outside its range {option.range_text()}")
