@@ -15,6 +15,7 @@ import numpy as np
 
 from .network import MLP
 from .ocp import OCP, x0_outside_box
+from .options import ipopt_warm_start_options
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -47,7 +48,12 @@ def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
 
 
 class PythonMPC:
-    """Pure-Python MPC: ``casadi.nlpsol('ipopt')`` with a shifted warm start."""
+    """Pure-Python MPC: ``casadi.nlpsol('ipopt')`` with a shifted warm start.
+
+    ``warm_start="primal-dual"`` is the generated C controller's default: after a successful
+    solve the next one starts from the shifted primal and dual solution, with the pushes and
+    the barrier of the option table (:func:`options.ipopt_warm_start_options`); a solve with
+    no previous solution is a cold start with IPOPT's own mu_init, as in C."""
 
     backend = "python"
 
@@ -57,9 +63,9 @@ class PythonMPC:
         self.ocp, self.problem = ocp, ocp.problem
         self.name = ocp.spec.controller
         self.warm_start = warm_start
-        extra = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                 "mu_init": 1e-3} if warm_start == "primal-dual" else None
-        self.solver = ocp.nlpsol(expand=expand, extra=extra)
+        self.solver = ocp.nlpsol(expand=expand)
+        self.warm_solver = (ocp.nlpsol(expand=expand, extra=ipopt_warm_start_options())
+                            if warm_start == "primal-dual" else None)
         self.reset()
 
     def reset(self) -> None:
@@ -73,12 +79,15 @@ class PythonMPC:
         ocp = self.ocp
         w0 = ocp.initial_guess(x) if w_guess is None else w_guess
         args = dict(x0=w0, p=x, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
-        if self.warm_start == "primal-dual" and self.lam_x is not None:
-            args.update(lam_x0=self.lam_x, lam_g0=self.lam_g)
+        solver = self.solver
+        if self.warm_solver is not None and self.lam_x is not None and w_guess is not None:
+            lam_g0, lam_x0 = ocp.shift_duals(self.lam_g, self.lam_x)
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            solver = self.warm_solver
         t0 = time.perf_counter()
-        sol = self.solver(**args)
+        sol = solver(**args)
         elapsed = time.perf_counter() - t0
-        stats = self.solver.stats()
+        stats = solver.stats()
         status = stats.get("return_status", "unknown")
         info = SolveInfo(success=status in SUCCESS_STATUSES, status=status,
                          iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,

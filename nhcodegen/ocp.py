@@ -226,6 +226,24 @@ class OCP:
             w[self.u_index[k]] = w_opt[self.u_index[min(k + 1, self.M - 1)]]
         return w
 
+    def shift_duals(self, lam_g: np.ndarray, lam_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shift the multipliers one stage forward, as the generated C does (nhmpc_shift_duals).
+
+        g = [x_0 - p; F(x_k, u_k) - x_{k+1}, k < M; tail rows]: the multiplier of the
+        constraint that defines x_k is the costate of x_k, so block k takes block k + 1 (block
+        0, whose x_0 enters with the opposite sign, takes minus block 1), tail stage j takes
+        j + 1, the bound multipliers follow their variables (like :meth:`shift`); the last
+        stages repeat."""
+        nx, defs = self.nx, self.M + 1
+        old = np.asarray(lam_g, dtype=float).reshape(-1)
+        blocks = old[:nx * defs].reshape(defs, nx)
+        tail = old[nx * defs:].reshape(-1, nx)
+        shifted = np.empty_like(blocks)
+        shifted[0] = -blocks[1]
+        shifted[1:] = blocks[np.minimum(np.arange(2, defs + 1), defs - 1)]
+        tail_shifted = tail[np.minimum(np.arange(1, len(tail) + 1), len(tail) - 1)] if len(tail) else tail
+        return np.concatenate([shifted.reshape(-1), tail_shifted.reshape(-1)]), self.shift(np.asarray(lam_x, dtype=float))
+
     def states(self, w: np.ndarray) -> np.ndarray:
         """Predicted states x_0..x_M (M+1, nx), followed by the network tail if there is one."""
         xs = np.array([w[i] for i in self.x_index])

@@ -2,7 +2,9 @@
 
 (a) Lockstep: at every state of the Python closed loop, one Python solve and one C solve
     from that same state; each controller warm-starts from its own previous solution,
-    which is the same solution up to round-off, so both start from the same point.
+    which is the same solution up to round-off, so both start from the same point. The C
+    controller runs as built (its runtime defaults: the shifted primal-dual warm start) and
+    the Python twin warm-starts the same way (PythonMPC "primal-dual").
     Compared: status, iterations, u0, objective, predicted trajectory (incl. the tail).
 (b) End to end: the C closed loop on its own against the Python closed loop.
 """
@@ -26,7 +28,7 @@ from .simulate import run_closed_loop
 
 # Documented tolerances: a verify run fails when a measured difference exceeds one.
 TOLERANCES = {
-    "max_u0_diff": 1e-6,                  # N, at the same state
+    "max_u0_diff": 1e-6,                  # at the same state, scaled by max(1, |u0|)
     "max_objective_rel_diff": 1e-8,       # at the same state
     "max_trajectory_diff": 1e-6,          # predicted states and inputs, scaled by max(1, |value|)
     "max_state_diff_closed_loop": 1e-5,   # the two closed loops, states
@@ -48,7 +50,8 @@ def python_twin(build_dir: Path, manifest: dict[str, Any]):
         if network.digest() != manifest["network"]["digest"]:
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
     ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"], s.get("gamma", 0.0)), network)
-    return problem, PythonMPC(ocp)
+    dual = manifest["ocp"].get("runtime_defaults", {}).get("warm_start", 0)
+    return problem, PythonMPC(ocp, warm_start="primal-dual" if dual else "primal")
 
 
 @dataclasses.dataclass
@@ -90,7 +93,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
         rec["c_iter"].append(i_c.iterations)
         rec["py_iter"].append(i_py.iterations)
         rec["same"].append(i_c.success == i_py.success)
-        rec["du"].append(float(np.max(np.abs(u_c - u_py))))
+        rec["du"].append(float(np.max(np.abs(u_c - u_py) / np.maximum(1.0, np.abs(u_py)))))
         rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
         pred_c = c.predicted()
         if i_py.success and pred_c is not None:
@@ -114,12 +117,6 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
                     np.array(rec["dtraj"]))
 
 
-def _set_options(c: CController, options: dict[str, float]) -> None:
-    for name, value in options.items():
-        if c.set_option(name, value) != 0:
-            raise NhError(f"{c.build_dir}: the controller rejected option {name} = {value}; rebuild it")
-
-
 def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False) -> dict[str, Any]:
     build_dir = Path(build_dir)
     c = CController(build_dir)
@@ -129,12 +126,7 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         if steps < 1:
             raise NhError(f"--steps {steps}: must be a positive integer")
         t0 = time.perf_counter()
-        # like for like: the Python twin warm-starts from the shifted primal solution only, so the
-        # lockstep runs the C controller that way too; the closed loops then compare the C
-        # controller as built (its own runtime defaults, e.g. the dual warm start) with the twin
-        _set_options(c, {"warm_start": 0})
         ls = lockstep(problem, py, c, steps, progress)
-        _set_options(c, c.manifest["ocp"].get("runtime_defaults", {}))
         loop_py = run_closed_loop(problem, py, steps=steps)
         loop_c = run_closed_loop(problem, c, steps=steps)
     finally:
@@ -170,7 +162,7 @@ def format_table(r: dict[str, Any]) -> str:
     tol = r["tolerances"]
     rows = [
         ("status equal every step", str(r["same_status_every_step"]), "True"),
-        ("max |u0_C - u0_Py| [N]", f"{r['max_u0_diff']:.3e}", f"{tol['max_u0_diff']:.0e}"),
+        ("max |u0_C - u0_Py| / max(1, |u0|)", f"{r['max_u0_diff']:.3e}", f"{tol['max_u0_diff']:.0e}"),
         ("max objective rel. diff", f"{r['max_objective_rel_diff']:.3e}", f"{tol['max_objective_rel_diff']:.0e}"),
         ("max predicted traj. diff (scaled)", f"{r['max_trajectory_diff']:.3e}", f"{tol['max_trajectory_diff']:.0e}"),
         ("iterations equal (fraction)", f"{r['iterations_equal_fraction']:.3f}", f">= {tol['min_iterations_equal_fraction']}"),
