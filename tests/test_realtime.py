@@ -1,6 +1,11 @@
-"""Real-time faults: from an infeasible state the solve returns within its time limit
-(plus at most one IPOPT iteration; the margin here is generous for a loaded CI machine)
-with an honest status and the safe input."""
+"""Real-time faults: from an infeasible state a time-limited solve stops early with an honest
+status and the safe input.
+
+No assertion here compares against a fixed wall-clock budget (a loaded machine would fail it).
+The limit is derived from the same solve measured without a limit, in the same process, and
+the checks are on behaviour: the solve stops before the unlimited one would, not before the
+limit, and the CPU time it took exceeds the limit by at most a few of its own iterations.
+"""
 
 import time
 
@@ -10,7 +15,13 @@ import pytest
 from nhcodegen.bind import CController
 
 INFEASIBLE = np.array([1.99, 3.14, 10.0, 0.0])  # at the rail's end, moving outward at full speed
-MARGIN = 0.1  # s
+ITERATIONS_OF_OVERRUN = 5  # the limit is checked at every iteration: allow a few iterations' cost
+
+
+def _cpu_of_solve(c, x):
+    t_cpu = time.process_time()
+    u, info = c(x)
+    return u, info, time.process_time() - t_cpu
 
 
 def test_infeasible_state_without_limit_is_reported_honestly(nh_build):
@@ -21,22 +32,26 @@ def test_infeasible_state_without_limit_is_reported_honestly(nh_build):
 
 
 @pytest.mark.parametrize("option", ["max_wall_time", "max_cpu_time"])
-def test_time_limit_is_respected(nh_build, pendulum, option):
-    limit = 0.03
+def test_time_limit_stops_the_solve_early(nh_build, pendulum, option):
+    with CController(nh_build) as free:  # the reference: the same solve after the same history, no limit
+        assert free(pendulum.x_init)[1].success
+        _, full, cpu_full = _cpu_of_solve(free, INFEASIBLE)
+    assert not full.success and full.iterations > 20, full
+    per_iteration = cpu_full / full.iterations
+    limit = cpu_full / 4  # binds on any machine: a quarter of what the solve needs
     with CController(nh_build) as c:
-        u_ok, ok = c(pendulum.x_init)   # a plan to fall back on (solved without a limit)
-        assert ok.success
+        assert c(pendulum.x_init)[1].success  # a plan to fall back on (solved without a limit)
         plan = c.predicted()[1]
         assert c.set_option(option, limit) == 0
-        t_cpu, t_wall = time.process_time(), time.perf_counter()
-        u, info = c(INFEASIBLE)
-        cpu, wall = time.process_time() - t_cpu, time.perf_counter() - t_wall
-    assert info.status in ("max_cpu_time", "infeasible") and not info.success
-    measured = wall if option == "max_wall_time" else cpu
-    assert measured <= limit + MARGIN, (option, measured)
-    assert info.solve_time <= wall + 1e-3
+        u, info, cpu = _cpu_of_solve(c, INFEASIBLE)
+    print(f"{option}: limit {limit * 1e3:.2f} ms, unlimited solve {cpu_full * 1e3:.2f} ms CPU in {full.iterations} "
+          f"iterations; limited: {info.iterations} iterations, {cpu * 1e3:.2f} ms CPU, {info.solve_time * 1e3:.2f} ms wall")
+    assert info.status == "max_cpu_time" and not info.success
+    assert info.iterations < full.iterations
+    # it stops only once the limit has passed (in its own clock), and within a few iterations of it
+    assert (info.solve_time if option == "max_wall_time" else cpu) >= limit
+    assert cpu <= limit + ITERATIONS_OF_OVERRUN * per_iteration
     np.testing.assert_allclose(u, np.clip(plan[1], -80, 80))  # the safe input: next stage of the plan
-    assert np.isfinite(u).all() and abs(u[0]) <= 80
 
 
 def test_limit_applies_to_each_solve_not_to_the_handle_lifetime(nh_build, pendulum):
