@@ -130,7 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="run the paper's whole study (Tables II-III, Figs. 2-4) and write a report", formatter_class=fmt)
     p.add_argument("-o", "--output", default="report", help="report directory (report.md, report.json, PNGs; cache/ inside)")
-    p.add_argument("--quick", action="store_true", help="the same pipeline at small sizes (minutes): 600 + 200 samples, 2 seeds keep 1, 100 epochs, N in {20, 27, 30}")
+    from .reproduce import QUICK
+
+    p.add_argument("--quick", action="store_true",
+                   help=f"the same pipeline at small sizes (minutes): {QUICK.samples} + {QUICK.val} samples, {QUICK.seeds} seeds "
+                        f"keep {QUICK.keep}, {QUICK.epochs} epochs, {QUICK.steps} steps, N in {{{', '.join(map(str, QUICK.sweep))}}}")
     p.add_argument("--workers", type=int, default=None, help="parallel local processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the tasks (training seeds, builds, closed loops, sweep points) on the Dask distributed scheduler at ADDRESS "

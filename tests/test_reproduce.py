@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from nhcodegen.reproduce import QUICK
 
 pytestmark = pytest.mark.slow
 
@@ -87,7 +88,7 @@ def test_quick_report_structure(quick):
     for name in rep["figures"]:
         assert (out / name).read_bytes()[:8] == PNG and f"]({name})" in md
     s = rep["settings"]
-    assert (s["samples"], s["val"], s["seeds"], s["keep"], s["epochs"], s["sweep"]) == (600, 200, 2, 1, 100, [20, 27, 30])
+    assert s == QUICK.as_dict()
     # every controller with every kept network; the optimising ones in both backends
     runs = rep["closed_loops"]
     ids = [r["id"] for r in runs]
