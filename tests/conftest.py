@@ -48,3 +48,8 @@ def short_build(tmp_path_factory):
     out = tmp_path_factory.mktemp("builds") / "short"
     run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
     return out
+
+
+def pytest_report_header(config):
+    return ("randomised tests use fixed seeds (in each test; the fuzz gate: tests/test_reliability.py FUZZ_SEED); "
+            "no assertion depends on wall-clock time")
