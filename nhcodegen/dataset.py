@@ -1,6 +1,6 @@
 """Training data: open-loop optima of the constraint-tightened OCP Phi_gamma.
 
-Sampling (ARCHITECTURE.md §3): with probability ``fresh_prob`` a state is drawn
+Sampling: with probability ``fresh_prob`` a state is drawn
 uniformly from the problem's sampling box; otherwise the chain continues from the
 previous solution's x_1, warm-started by shifting it. A failed solve is not stored and
 is followed by a fresh draw. The work is split into independent chains, each with its

@@ -6,7 +6,7 @@ solver's predicted iterate. The trajectory cost is
     J = sum_{t < T} x_t' Q x_t + u_t' R u_t
 
 over the steps taken; the run stops at the first failed solve, and J sums the
-steps before it (ARCHITECTURE.md §1).
+steps before it.
 """
 
 from __future__ import annotations

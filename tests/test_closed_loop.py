@@ -1,4 +1,4 @@
-"""The paper's reference figures with the pure-Python backend (ARCHITECTURE.md §1)."""
+"""The paper's reference figures with the pure-Python backend (baseline J 105.23, short horizon infeasible at step 69)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The inverted pendulum on a cart of the paper (ARCHITECTURE.md §1).
+"""The inverted pendulum on a cart of the paper, with the physically correct equations.
 
 State x = [p, theta, v, omega]; theta = 0 is upright and theta > 0 leans toward -p.
 These are the physically correct equations; the paper's printed ones drop the
