@@ -122,7 +122,7 @@ class Settings:
 
 
 FULL = Settings()
-QUICK = Settings(samples=400, val=150, seeds=2, keep=1, epochs=60, sweep=(20, 27, 30), steps=150, repeats=1, quick=True)
+QUICK = Settings(samples=400, val=150, seeds=2, keep=1, epochs=60, sweep=(20, 27, 30), repeats=1, quick=True)
 
 
 # ============================================================================ helpers
