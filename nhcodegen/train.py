@@ -81,7 +81,11 @@ def _standardiser(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, progress=None) -> MLP:
     """Train one MLP; ``progress(epoch, loss)`` is called every few epochs."""
-    import torch
+    try:
+        import torch
+    except ImportError:
+        raise NhError("training needs PyTorch, which is not installed: pip install 'nhcodegen[train]' "
+                      "(the project's set-up pins the CPU build: pip install torch==2.13.0)") from None
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
