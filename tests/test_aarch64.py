@@ -75,7 +75,7 @@ def test_qemu_closed_loop_matches_native(builds):
     assert "cost" in arm and "cost" in host, out[-500:]
     assert arm["steps_taken"] == host["steps_taken"] and arm["feasible"] == host["feasible"]
     cost_arm, cost_host = float(arm["cost"]), float(host["cost"])
-    assert cost_host > 0 and abs(cost_arm - cost_host) / cost_host < 0.005, (cost_arm, cost_host)
+    assert cost_host > 0 and abs(cost_arm - cost_host) / cost_host < 1e-8, (cost_arm, cost_host)  # measured: identical
     print(f"aarch64 (qemu, {seconds:.1f} s) cost {cost_arm:.6f}, native cost {cost_host:.6f}")
 
 
@@ -88,7 +88,7 @@ def test_report_with_cross_build(builds, tmp_path):
     native, cross = builds["native"], builds[TARGET]
     proc = run_cli("report", native, "--cross", cross, "--steps", 80, "-o", tmp_path / "rep", "--json", check=True)
     x = json.loads(proc.stdout)["cross"]
-    assert x["cost_rel_diff"] < 0.005 and x["feasible_qemu"] == x["feasible_native"]
+    assert x["cost_rel_diff"] < 1e-8 and x["feasible_qemu"] == x["feasible_native"]
     assert x["sizes"]["main_nhmpc"]["text"] > 0 and x["sizes"]["libnhmpc_a_bytes"] > 0
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "aarch64-linux-gnu" in md and "not target timings" in md

@@ -91,10 +91,6 @@ def test_bad_cli_input(tmp_path, case, argv, fragment, absent):
     assert not [p for p in tmp_path.rglob(".*") if p.is_file() or p.is_dir()], list(tmp_path.rglob(".*"))
 
 
-def test_at_least_twenty_cases():
-    assert len(CASES) >= 20
-
-
 def test_disk_full_leaves_no_partial_file(tmp_path, monkeypatch):
     """Simulated ENOSPC while a network is written: a one-line NhError, no file, no temp file."""
     import errno

@@ -118,8 +118,8 @@ def test_simulate_backend_c_matches_python(nh_build):
     c = json.loads(run_cli("simulate", "--backend", "c", "--build", nh_build, "--json", check=True).stdout)
     py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
     assert c["backend"] == "c" and c["controller"] == "nh" and c["feasible"]
-    assert abs(c["cost"] - py["cost"]) / py["cost"] < 1e-4
-    assert 103.0 <= c["cost"] <= 108.0
+    assert c["steps_taken"] == py["steps_taken"] == 250
+    assert abs(c["cost"] - py["cost"]) / py["cost"] < 1e-7  # measured: 1.4e-9 (C as built vs the Python primal warm start)
 
 
 def test_verify_passes_on_default_build(nh_build):

@@ -186,7 +186,7 @@ def test_firmware_example_and_ctest(nh_build, tmp_path):
     assert float(summary["final_state_inf_norm"]) < 0.01
     # the same network in the pure-Python nh controller
     py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
-    assert abs(float(summary["cost"]) - py["cost"]) / py["cost"] < 0.005
+    assert abs(float(summary["cost"]) - py["cost"]) / py["cost"] < 1e-7  # measured: equal to 1e-9
 
 
 @pytest.mark.parametrize("controller,horizon,tail", [("baseline", 30, 0), ("nh", 8, 22), ("nh-nobounds", 8, 22),

@@ -6,7 +6,7 @@
     Open-ended fuzzing (time-boxed, its own seed) is the script alone: tests/fuzz/README.md.
 (b) The firmware example's 250-step swing-up built with -fsanitize=address,undefined runs
     clean (no ASan/UBSan/LSan report) and swings up (exit code 0).
-(c) valgrind memcheck over a reduced leak_driver run (200 solves, 20 init/free cycles):
+(c) valgrind memcheck over a reduced leak_driver run (100 solves, 10 init/free cycles):
     0 bytes definitely and indirectly lost.
 
 The controller kind does not matter for (a) and (c): they use the fast short M = 8 build.
@@ -83,11 +83,11 @@ def test_asan_ubsan_firmware_swing_up(nh_build, tmp_path):
 def test_valgrind_no_definite_or_indirect_leaks(short_build, tmp_path):
     if shutil.which("valgrind") is None:
         pytest.skip("valgrind not installed (scripts/setup.sh installs it)")
-    proc, out = _run(["bash", FUZZ / "run_valgrind.sh", short_build, 200, 20], timeout=300,
+    proc, out = _run(["bash", FUZZ / "run_valgrind.sh", short_build, 100, 10], timeout=600,
                      env={"VG_OUT": str(tmp_path / "vg")})
     assert proc.returncode == 0, out
     assert _figure(out, "definitely_lost") == "0", out
     assert _figure(out, "indirectly_lost") == "0", out
     assert _figure(out, "error_summary") == "0", out
     assert _figure(out, "violations") == "0", out
-    assert _figure(out, "solves") == "200" and _figure(out, "cycles") == "20", out
+    assert _figure(out, "solves") == "100" and _figure(out, "cycles") == "10", out

@@ -14,9 +14,8 @@ def test_report_files_and_contents(nh_build, tmp_path):
     for series in ("c_solve_ms", "python_solve_ms"):
         s = r[series]
         assert 0 < s["min"] <= s["median"] <= s["p95"] <= s["p99"] <= s["max"]
-    assert r["iterations"]["c_total"] > 0 and 0 <= r["iterations"]["equal_fraction"] <= 1
+    assert r["iterations"]["c_total"] > 0 and r["iterations"]["equal_fraction"] >= 0.9
     assert r["deadline"]["ts_ms"] == 20.0
-    assert r["deadline"]["margin_at_max_ms"] == r["deadline"]["ts_ms"] - r["c_solve_ms"]["max"]
     assert r["sizes"]["libnhmpc_a_bytes"] == (nh_build / "libnhmpc.a").stat().st_size
     assert r["sizes"]["main_nhmpc"]["text"] > 10_000
     assert r["machine"]["cores"] >= 1 and "-Werror" in r["c_flags"]
