@@ -4,4 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")"
 bash scripts/setup.sh
 bash scripts/setup-aarch64.sh   # cross tools and arm64 sysroot: the aarch64 tests run, not skip
-exec .venv/bin/python -m pytest -q "$@"
+# one pytest worker per core; a test file stays on one worker (its fixtures are built once)
+exec .venv/bin/python -m pytest -q -n auto --dist loadfile "$@"
