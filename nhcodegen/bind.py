@@ -39,6 +39,20 @@ def _read_manifest(build_dir: Path) -> dict[str, Any]:
         raise NhError(f"--build {build_dir}: manifest.json is corrupt; rebuild with nhcodegen build --force") from None
 
 
+def build_problem(build_dir: Path, man: dict[str, Any]):
+    """The problem a build was made for, from its manifest (no model file needed)."""
+    from .problem import Problem, load_problem
+
+    where = f"build {build_dir}"
+    if "problem_description" in man:
+        problem = Problem.from_description(man["problem_description"], source=where)
+    else:  # older manifests stored only the spelling of --problem
+        problem = load_problem(man["settings"]["problem"])
+    if problem.digest() != man.get("problem_digest"):
+        raise NhError(f"{where}: built from a different definition of problem {problem.name!r}; rebuild it")
+    return problem
+
+
 def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
@@ -103,6 +117,10 @@ class CController:
         self._x = self.ffi.new("double[]", self.nx)
         self._u = self.ffi.new("double[]", self.nu)
         self._info = self.ffi.new("nhmpc_info *")
+
+    def problem(self):
+        """The problem this controller was built for, rebuilt from the manifest alone."""
+        return build_problem(self.build_dir, self.manifest)
 
     def status_name(self, status: int) -> str:
         return self.ffi.string(self.lib.nhmpc_status_name(status)).decode()

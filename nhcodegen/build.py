@@ -21,13 +21,13 @@ from .errors import NhError
 from .models import controller_network
 from .network import MLP
 from .ocp import OCP, OCPSpec
-from .problem import load_problem
+from .problem import as_problem
 
 ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
 
 
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
-    problem = load_problem(settings.problem)
+    problem = as_problem(settings.problem)
     if settings.controller == "imitation":
         raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
@@ -68,6 +68,8 @@ def cmake_build(src: Path, build_dir: Path, log: Path, extra: list[str] | None =
 def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSettings, out: Path,
                      digest: str) -> dict[str, Any]:
     exported = codegen.export_functions(ocp, out)
+    if network is not None:
+        network.save(out / codegen.NETWORK_FILE)
     files = codegen.render(codegen.render_context(ocp, exported, digest), out)
     files += ["nhmpc_functions.c", "nhmpc_functions.h"]
     return codegen.manifest(ocp, settings, network, digest, out, files)

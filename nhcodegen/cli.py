@@ -27,8 +27,19 @@ def _fmt_command(argv: list[str]) -> str:
     return "nhcodegen " + " ".join(shlex.quote(a) for a in argv)
 
 
-def _add_problem(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--problem", default="pendulum", help="built-in problem name or a Python model file defining problem()")
+def _add_problem(p: argparse.ArgumentParser, made_for: str | None = None) -> None:
+    default = f"the one {made_for} was made for" if made_for else "pendulum"
+    p.add_argument("--problem", default=None,
+                   help=f"built-in problem name or a Python model file defining problem() (default: {default})")
+
+
+def _problem_of(args: argparse.Namespace, made_for, artefact: str):
+    """The problem an artefact was made for; an explicit --problem must be the same one."""
+    from .problem import check_same_problem, load_problem
+
+    if args.problem is not None:
+        check_same_problem(made_for, load_problem(args.problem), artefact)
+    return made_for
 
 
 def _add_controller(p: argparse.ArgumentParser, *, default: str, choices) -> None:
@@ -56,11 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warm-start", default="primal", choices=("primal", "primal-dual"), help="warm start of each solve")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="write a PNG of states, input and solve time")
+    p.add_argument("--check", action="store_true", help="exit with status 3 when the closed loop is infeasible")
 
     p = sub.add_parser("datagen", help="generate training data with the constraint-tightened OCP Phi_gamma", formatter_class=fmt)
     _add_problem(p)
-    p.add_argument("--horizon", type=int, default=8, help="M: stages of the real model in the neural horizon controller")
-    p.add_argument("--tail", type=int, default=22, help="N - M: stages the network predicts (tightened by gamma)")
+    p.add_argument("--horizon", type=int, default=None, help="M: stages of the real model in the neural horizon controller (default: the problem's M)")
+    p.add_argument("--tail", type=int, default=None, help="N - M: stages the network predicts, tightened by gamma (default: the problem's N - M)")
     p.add_argument("--gamma", type=float, default=0.25, help="tightening of the tail stages (infinity-norm ball)")
     p.add_argument("--engine", default="python", choices=("python", "c"),
                    help="solver of Phi_gamma: CasADi + IPOPT, or its generated C controller (built first, several times faster)")
@@ -87,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="check the compiled C controller against the pure-Python one", formatter_class=fmt)
     p.add_argument("build", help="directory made by nhcodegen build")
+    _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -94,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("build", help="directory made by nhcodegen build")
     p.add_argument("-o", "--output", default=None, help="report directory (default: BUILD/report)")
     p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu) of the same controller to run under qemu")
+    _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -117,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
     p.add_argument("--data", required=True, help="data set written by nhcodegen datagen")
+    _add_problem(p, made_for="the data set")
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
     p.add_argument("--seeds", type=int, default=10, help="training runs with different seeds")
     p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then J)")
@@ -187,24 +202,35 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .problem import load_problem
     from .simulate import run_closed_loop
 
-    problem = load_problem(args.problem)
-    steps = problem.steps if args.steps is None else args.steps
-    if steps < 1:
-        raise NhError(f"--steps {steps}: must be a positive integer")
     if args.backend == "c":
         from .bind import load_controller
 
         if args.build is None:
             raise NhError("--backend c needs --build DIR (a directory made by nhcodegen build)")
         controller = load_controller(args.build)
+        problem = _problem_of(args, controller.problem(), f"build {args.build}")
         ctrl, horizon, tail = controller.name, controller.horizon, controller.tail
     else:
+        problem = load_problem(args.problem)
+        if args.problem is None and args.model is not None:  # a network knows its problem
+            from .network import load_network
+
+            net = load_network(args.model)
+            if "problem_description" in net.metadata:
+                from .problem import Problem
+
+                problem = Problem.from_description(net.metadata["problem_description"], source=f"--model {args.model}")
         ctrl, horizon, tail = resolve_controller(args, problem)
         from .controllers import make_python_controller
 
         controller, _ = make_python_controller(problem, ctrl, horizon, tail, args.model, args.warm_start)
+    steps = problem.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise NhError(f"--steps {steps}: must be a positive integer")
     result = run_closed_loop(problem, controller, steps=steps, progress=not args.json and sys.stderr.isatty())
     summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)
+    if summary["steps_taken"] == 0:
+        summary["cost"] = None  # no step, no cost: 0.0 would read as a perfect run
     if args.plot:
         from .plots import plot_closed_loops
 
@@ -213,7 +239,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-    return 0
+    return 3 if args.check and not summary["feasible"] else 0
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -222,7 +248,7 @@ def format_summary(s: dict[str, Any]) -> str:
     lines = [
         f"{s['problem']}: controller {s['controller']} (horizon {s['horizon']}, tail {s['tail']}), backend {s['backend']}",
         f"  steps          {s['steps_taken']} / {s['steps']}  {status}",
-        f"  cost J         {s['cost']:.4f}",
+        f"  cost J         {s['cost']:.4f}" if s["cost"] is not None else "  cost J         none (no step taken)",
         f"  solve time ms  median {ms['median']:.3f}  p95 {ms['p95']:.3f}  max {ms['max']:.3f}  mean {ms['mean']:.3f}",
         f"  iterations     total {s['iterations']['total']}  max {s['iterations']['max']}",
         f"  bound viol.    input {s['max_input_violation']:.3g}  state {s['max_state_violation']:.3g}",
@@ -234,8 +260,14 @@ def format_summary(s: dict[str, Any]) -> str:
 @command("datagen")
 def cmd_datagen(args: argparse.Namespace) -> int:
     from .dataset import DataSpec, generate
+    from .problem import load_problem
 
-    spec = DataSpec(args.problem, args.horizon, args.tail, args.gamma, args.samples, args.val, args.seed)
+    problem = load_problem(args.problem)
+    horizon = problem.short_horizon if args.horizon is None else args.horizon
+    tail = problem.horizon - horizon if args.tail is None else args.tail
+    if args.tail is None and tail < 1:
+        raise NhError(f"--horizon {horizon}: leaves no tail of the problem's N = {problem.horizon}; pass --tail")
+    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
@@ -244,7 +276,8 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"wrote {out}: {spec.samples} training + {spec.val} validation samples in {result['seconds']:.1f} s "
+        print(f"wrote {out}: {spec.samples} training + {spec.val} validation samples of {problem.name} (M = {horizon}, tail {tail}) "
+              f"in {result['seconds']:.1f} s "
               f"({result['failures']} failed solves redrawn, {result['chains']} chains)")
         print(f"verified: every tail state lies in the box tightened by gamma = {spec.gamma} "
               f"(worst excess {result['max_tail_excess_over_tightened_box']:.2e}, tolerance 1e-6)")
@@ -258,8 +291,9 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .codegen import BuildSettings
     from .problem import load_problem
 
-    ctrl, horizon, tail = resolve_controller(args, load_problem(args.problem))
-    settings = BuildSettings(ctrl, horizon, tail, args.problem, args.model, target=args.target)
+    problem = load_problem(args.problem)
+    ctrl, horizon, tail = resolve_controller(args, problem)
+    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target)
     result = build(settings, args.output, force=args.force)
     if args.json:
         print(json.dumps(result))
@@ -277,7 +311,10 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     from .verify import format_table, verify
 
-    result = verify(args.build, args.steps, progress=not args.json and sys.stderr.isatty())
+    from .problem import load_problem
+
+    given = None if args.problem is None else load_problem(args.problem)
+    result = verify(args.build, args.steps, progress=not args.json and sys.stderr.isatty(), problem=given)
     print(json.dumps(result) if args.json else format_table(result))
     return 0 if result["passed"] else 3
 
@@ -286,7 +323,11 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import report
 
-    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty(), cross=args.cross)
+    from .problem import load_problem
+
+    given = None if args.problem is None else load_problem(args.problem)
+    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty(), cross=args.cross,
+               problem=given)
     if args.json:
         print(json.dumps(r))
     else:
@@ -345,7 +386,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
-                   progress=not args.json, command=_fmt_command(args.argv))
+                   progress=not args.json, command=_fmt_command(args.argv), problem=args.problem)
     if args.json:
         print(json.dumps(report))
         return 0

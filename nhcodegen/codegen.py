@@ -76,6 +76,7 @@ TEMPLATE_MAP = {
     "CMakeLists.txt.j2": "CMakeLists.txt",
     "main_nhmpc.c.j2": "main_nhmpc.c",
 }
+NETWORK_FILE = "network.npz"  # the build's own copy of its network: the build directory is self-contained
 RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_kkt.h", "nhmpc_kkt.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
 CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
@@ -226,6 +227,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "lbw": c_array(ocp.lbw), "ubw": c_array(ocp.ubw), "lbg": c_array(ocp.lbg), "ubg": c_array(ocp.ubg),
         "u_lb": c_array(p.u_lb), "u_ub": c_array(p.u_ub), "x_lb": c_array(p.x_lb), "x_ub": c_array(p.x_ub),
         "x_init": c_array(p.x_init), "Q": c_array(p.Q), "R": c_array(p.R),
+        "x_ref": c_array(p.x_ref), "u_ref": c_array(p.u_ref),
         "nnz_jac": exported["nnz_jac"], "jac_row": c_int_array(exported["jac_row"]), "jac_col": c_int_array(exported["jac_col"]),
         "nnz_hess": exported["nnz_hess"], "hess_row": c_int_array(exported["hess_row"]), "hess_col": c_int_array(exported["hess_col"]),
         "sz_arg": exported["sz_arg"], "sz_res": exported["sz_res"], "sz_iw": exported["sz_iw"], "sz_w": exported["sz_w"],
@@ -267,13 +269,18 @@ class BuildSettings:
     controller: str
     horizon: int
     tail: int
-    problem: str
+    problem: Any  # a Problem, or a built-in name / model file path (the CLI's spelling)
     model: str | None
     target: str = "native"
     gamma: float = 0.0  # tightening of the tail (phi_gamma, the data-generation OCP)
 
     def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        from .problem import problem_label
+
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["problem"] = problem_label(self.problem)
+        d["model"] = None if self.model is None else str(Path(self.model).resolve())
+        return d
 
 
 def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
@@ -295,12 +302,13 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
     return {
         "generator": "nhcodegen", "generator_version": __version__, "casadi_version": ca.__version__,
         "input_hash": digest, "settings": settings.as_dict(),
-        "problem": {k: v for k, v in p.describe().items() if k != "dynamics"}, "problem_digest": p.digest(),
+        "problem": p.settings(), "problem_digest": p.digest(), "problem_description": p.describe(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
                 "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
                 "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
+                                                 "file": NETWORK_FILE,
                                                  "train_command": network.metadata.get("train_command"),
                                                  "data_hash": network.metadata.get("data_hash")},
         "c_flags": list(C_FLAGS), "cxx_flags": list(CXX_FLAGS),

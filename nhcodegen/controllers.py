@@ -40,9 +40,10 @@ class Controller(Protocol):
 def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
     """The input applied when a solve fails or x is invalid (the C controller's policy):
     the next stage of the last successful plan (one further per consecutive failure),
-    zero once that plan is used up, clipped to the input box."""
+    the reference input u_ref (the equilibrium input; zero by default) once that plan is
+    used up, clipped to the input box."""
     k = 1 + failures
-    u = plan[k] if plan is not None and k < len(plan) else np.zeros(problem.nu)
+    u = plan[k] if plan is not None and k < len(plan) else problem.u_ref
     return np.clip(np.nan_to_num(u, nan=0.0), problem.u_lb, problem.u_ub)
 
 

@@ -24,17 +24,17 @@ import numpy as np
 from .errors import NhError
 from .files import arrays_digest, ensure_writable_dir, savez_deterministic
 from .parallel import map_with_progress
-from .problem import Problem, load_problem
+from .problem import Problem, as_problem, load_problem, problem_label
 
 FORMAT = "nhcodegen-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the problem description travels in the metadata
 SAMPLES_PER_CHAIN = 500
 TIGHTENING_TOLERANCE = 1e-6  # IPOPT relaxes bounds by bound_relax_factor (1e-8, relative)
 
 
 @dataclasses.dataclass(frozen=True)
 class DataSpec:
-    problem: str  # built-in name or model file path: workers rebuild the problem from it
+    problem: Any  # a Problem, or a built-in name / model file path (the CLI's spelling)
     horizon: int
     tail: int
     gamma: float
@@ -42,6 +42,10 @@ class DataSpec:
     val: int
     seed: int
     fresh_prob: float = 0.1
+
+    def settings(self) -> dict[str, Any]:
+        """JSON-ready fields; the problem recorded by name or absolute model path."""
+        return {**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)}, "problem": problem_label(self.problem)}
 
     def check(self, problem: Problem) -> None:
         if self.horizon < 1 or self.tail < 1:
@@ -112,7 +116,7 @@ def build_c_engine(spec: DataSpec, problem: Problem) -> Path:
     from .build import build
     from .codegen import BuildSettings
 
-    settings = BuildSettings("phi_gamma", spec.horizon, spec.tail, spec.problem, None, gamma=spec.gamma)
+    settings = BuildSettings("phi_gamma", spec.horizon, spec.tail, problem, None, gamma=spec.gamma)
     tag = hashlib.sha256(json.dumps([problem.digest(), spec.horizon, spec.tail, spec.gamma]).encode()).hexdigest()[:16]
     out = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nhcodegen" / "datagen" / f"{problem.name}-{tag}"
     build(settings, out)
@@ -123,8 +127,7 @@ def build_c_engine(spec: DataSpec, problem: Problem) -> Path:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(spec: DataSpec, engine_build: str | None, queue) -> None:
-    problem = load_problem(spec.problem)
+def _worker_init(spec: DataSpec, problem: Problem, engine_build: str | None, queue) -> None:
     engine = CEngine(engine_build) if engine_build else PythonEngine(spec, problem)
     _WORKER.update(problem=problem, engine=engine, queue=queue, fresh_prob=spec.fresh_prob)
 
@@ -168,7 +171,7 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
 
     ``engine``: "python" (CasADi + IPOPT) or "c" (the generated C controller of Phi_gamma,
     built first: several times faster; same OCP, optima equal to solver tolerance)."""
-    problem = load_problem(spec.problem)
+    problem = as_problem(spec.problem)
     spec.check(problem)
     if engine not in ENGINES:
         raise NhError(f"--engine {engine}: choose one of {', '.join(ENGINES)}")
@@ -193,7 +196,7 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
     try:
         results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, initializer=_worker_init,
-                                    initargs=(spec, engine_build), on_message=bar.update if bar else None)
+                                    initargs=(spec, problem, engine_build), on_message=bar.update if bar else None)
     finally:
         if bar:
             bar.close()
@@ -231,9 +234,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         "max_tail_excess_over_tightened_box": worst,
         "engine": engine,
     }
-    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **dataclasses.asdict(spec),
-            "problem_settings": {k: v for k, v in problem.describe().items() if k != "dynamics"},
-            "problem_digest": problem.digest(), "solver": stats, "content_hash": arrays_digest(arrays),
+    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **spec.settings(),
+            "problem_description": problem.describe(), "problem_digest": problem.digest(), "solver": stats, "content_hash": arrays_digest(arrays),
             "command": command}
     arrays["metadata"] = np.array(json.dumps(meta, sort_keys=True))
     savez_deterministic(out, arrays)
@@ -254,6 +256,16 @@ class Dataset:
     def tail(self) -> int:
         return int(self.meta["tail"])
 
+    def problem(self, source: str = "data set") -> Problem:
+        """The problem the data set was made for, rebuilt from its own description."""
+        if "problem_description" in self.meta:
+            problem = Problem.from_description(self.meta["problem_description"], source=source)
+        else:  # format 1: only the spelling of --problem was stored
+            problem = load_problem(self.meta["problem"])
+        if problem.digest() != self.meta.get("problem_digest"):
+            raise NhError(f"{source}: was generated for a different definition of problem {problem.name!r}; regenerate it")
+        return problem
+
     def split(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         if f"{name}_X" not in self.arrays:
             raise NhError(f"data set has no {name!r} split; regenerate it with --val > 0")
@@ -272,6 +284,8 @@ def load_dataset(path: str | Path) -> Dataset:
         raise NhError(f"data file {path}: not a readable nhcodegen data set ({type(exc).__name__}); regenerate it") from None
     if meta.get("format") != FORMAT:
         raise NhError(f"data file {path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("format_version", 1) > FORMAT_VERSION:
+        raise NhError(f"data file {path}: format version {meta['format_version']} is newer than this nhcodegen reads ({FORMAT_VERSION}); upgrade")
     if arrays_digest(arrays) != meta.get("content_hash"):
         raise NhError(f"data file {path}: content hash mismatch (file altered or corrupt); regenerate it")
     return Dataset(meta, arrays)

@@ -10,6 +10,8 @@ initial state is the parameter ``p = x_init``, so one NLP serves every solve.
 Variants (``controller``):
 
 * ``baseline`` / ``short``: the plain OCP with horizon N or M (terminal weight P).
+Costs weigh deviations from the problem's reference (x - x_ref, u - u_ref; zero by default).
+
 * ``nh``: x~_{M+1..N} = f_s(x_M) closes the problem with the cost sum x~'Q x~ (the last
   one weighted by P) and hard bounds x~ in X; ``nh-nobounds`` drops the bounds.
 * ``cost``: f_c(x_M) = [tail state cost, tail input cost] is added to the objective.
@@ -107,11 +109,15 @@ class OCP:
         step = problem.step_function()
         # sparse: structural zeros of the weights are skipped in every product and derivative
         Q, R, P = (ca.sparsify(ca.DM(a)) for a in (problem.Q, problem.R, problem.P))
+        # every cost weighs the deviation from the reference; the boxes bound the real values
+        x_ref, u_ref = ca.DM(problem.x_ref), ca.DM(problem.u_ref)
+        dxs = [x - x_ref if problem.x_ref.any() else x for x in xs]
+        dus = [u - u_ref if problem.u_ref.any() else u for u in us]
 
         f = 0
         g = [xs[0] - p]
         for k in range(M):
-            f += ca.bilin(Q, xs[k], xs[k]) + ca.bilin(R, us[k], us[k])
+            f += ca.bilin(Q, dxs[k], dxs[k]) + ca.bilin(R, dus[k], dus[k])
             g.append(step(xs[k], us[k]) - xs[k + 1])
         lbw = np.tile(np.concatenate([problem.x_lb, problem.u_lb]), M)
         ubw = np.tile(np.concatenate([problem.x_ub, problem.u_ub]), M)
@@ -121,7 +127,7 @@ class OCP:
         self.tail_function: ca.Function | None = None
         ctrl = spec.controller
         if ctrl in ("baseline", "short", "phi_gamma"):
-            f += ca.bilin(P, xs[M], xs[M])
+            f += ca.bilin(P, dxs[M], dxs[M])
             if ctrl == "phi_gamma":
                 for k in range(spec.horizon + 1, M + 1):
                     lbw[self.x_index[k]] = problem.x_lb + spec.gamma
@@ -130,9 +136,10 @@ class OCP:
             net = self.network.casadi_function("tail_net")
             tail = net(xs[M])
             self.tail_function = ca.Function("tail_states", [w], [tail])
-            f += ca.bilin(Q, xs[M], xs[M])
+            f += ca.bilin(Q, dxs[M], dxs[M])
             for j in range(spec.tail):
                 xt = tail[j * nx:(j + 1) * nx]
+                xt = xt - x_ref if problem.x_ref.any() else xt
                 f += ca.bilin(P if j == spec.tail - 1 else Q, xt, xt)
             if ctrl == "nh":
                 g.append(tail)
@@ -141,7 +148,7 @@ class OCP:
         elif ctrl == "cost":
             net = self.network.casadi_function("tail_cost_net")
             c = net(xs[M])
-            f += ca.bilin(Q, xs[M], xs[M]) + c[0] + c[1]
+            f += ca.bilin(Q, dxs[M], dxs[M]) + c[0] + c[1]
 
         self.w, self.p, self.f, self.g = w, p, f, ca.vertcat(*g)
         self.lbw, self.ubw = lbw, ubw

@@ -34,6 +34,8 @@ import numpy as np
 
 from .errors import ProblemError
 
+PROBLEM_FORMAT = "nhcodegen-problem"
+PROBLEM_FORMAT_VERSION = 1
 _C_IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -76,9 +78,13 @@ class Problem:
     inputs (x, u) and one output, or a Python callable taking CasADi symbols.
     Q, R, P: stage state, stage input and terminal weights (diagonal values or matrices).
     x_lb/x_ub, u_lb/u_ub: boxes on every predicted state (including x_N) and input.
+    x_ref, u_ref: the regulated point (default zero): every cost weighs the deviations
+    (x - x_ref)'Q(x - x_ref) + (u - u_ref)'R(u - u_ref), while the boxes bound the real
+    states and inputs. u_ref is also the input applied when a solve fails with no plan left.
     horizon: baseline horizon N; short_horizon: M; ts: sampling time; substeps: RK4
     substeps per interval. sample_center/sample_halfwidth: the box that data
-    generation draws fresh initial states from.
+    generation draws fresh initial states from (centre default: x_ref).
+    state_units/input_units: optional unit strings, for tables and plots.
     """
 
     name: str
@@ -101,6 +107,10 @@ class Problem:
     steps: int = 250
     sample_center: Any = None
     sample_halfwidth: Any = None
+    x_ref: Any = None
+    u_ref: Any = None
+    state_units: Sequence[str] | None = None
+    input_units: Sequence[str] | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
@@ -138,11 +148,31 @@ class Problem:
             set_(ub, hi)
         if not np.isfinite(self.u_lb).all() or not np.isfinite(self.u_ub).all():
             raise ProblemError("problem.u_lb/u_ub: input bounds must be finite (the safe input policy needs them)")
+        for field, names in (("state_units", self.state_names), ("input_units", self.input_names)):
+            units = getattr(self, field)
+            if units is not None:
+                if isinstance(units, str) or len(units) != len(names) or not all(isinstance(x, str) for x in units):
+                    raise ProblemError(f"problem.{field}: must be {len(names)} strings (one per name), got {units!r}")
+                set_(field, tuple(units))
+        for field, n, lo, hi in (("x_ref", nx, self.x_lb, self.x_ub), ("u_ref", nu, self.u_lb, self.u_ub)):
+            ref = _as_vector(np.zeros(n) if getattr(self, field) is None else getattr(self, field), n, field)
+            if not np.isfinite(ref).all():
+                raise ProblemError(f"problem.{field}: must be finite")
+            outside = np.nonzero((ref < lo) | (ref > hi))[0]
+            if outside.size:
+                i = int(outside[0])
+                raise ProblemError(f"problem.{field}: value {ref[i]:g} at index {i} lies outside its box [{lo[i]:g}, {hi[i]:g}]")
+            set_(field, ref)
         x0 = _as_vector(self.x_init, nx, "x_init")
         if not np.isfinite(x0).all():
             raise ProblemError("problem.x_init: must be finite")
+        outside = np.nonzero((x0 < self.x_lb) | (x0 > self.x_ub))[0]
+        if outside.size:
+            i = int(outside[0])
+            raise ProblemError(f"problem.x_init: {self.state_names[i]} = {x0[i]:g} lies outside the state box "
+                               f"[{self.x_lb[i]:g}, {self.x_ub[i]:g}]; move x_init or widen x_lb/x_ub")
         set_("x_init", x0)
-        center = np.zeros(nx) if self.sample_center is None else self.sample_center
+        center = self.x_ref if self.sample_center is None else self.sample_center
         half = self.sample_halfwidth
         if half is None:
             half = np.where(np.isfinite(self.x_ub - self.x_lb), 0.25 * (self.x_ub - self.x_lb) / 2, 1.0)
@@ -152,9 +182,9 @@ class Problem:
             raise ProblemError("problem.sample_halfwidth: must be non-negative")
         set_("dynamics", self._check_dynamics(self.dynamics, nx, nu))
 
-    @staticmethod
-    def _check_dynamics(dyn: Any, nx: int, nu: int) -> ca.Function:
+    def _check_dynamics(self, dyn: Any, nx: int, nu: int) -> ca.Function:
         x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        numeric_hint = "use CasADi functions (casadi.sin, casadi.exp, ...), not math or numpy ones, on the symbols"
         if isinstance(dyn, ca.Function):
             if dyn.n_in() != 2 or dyn.n_out() != 1:
                 raise ProblemError("problem.dynamics: a casadi.Function must take (x, u) and return xdot")
@@ -165,6 +195,10 @@ class Problem:
         elif callable(dyn):
             try:
                 xdot = ca.vertcat(dyn(x, u))
+            except TypeError as exc:
+                if re.search(r"float|real number|SX", str(exc)):
+                    raise ProblemError(f"problem.dynamics: works on numbers only (TypeError: {str(exc).splitlines()[0]}); {numeric_hint}") from None
+                raise ProblemError(f"problem.dynamics: calling it with CasADi symbols failed: TypeError: {str(exc).splitlines()[0]}") from None
             except Exception as exc:
                 raise ProblemError(f"problem.dynamics: calling it with CasADi symbols failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
         else:
@@ -172,11 +206,39 @@ class Problem:
         if not isinstance(xdot, (ca.SX, ca.MX, ca.DM)) or xdot.shape != (nx, 1):
             shape = getattr(xdot, "shape", None)
             raise ProblemError(f"problem.dynamics: must return {nx} derivatives, got shape {shape}")
-        f = ca.Function("dynamics", [x, u], [ca.SX(xdot)], ["x", "u"], ["xdot"])
-        probe = np.asarray(f(np.zeros(nx), np.zeros(nu))).reshape(-1)
-        if not np.isfinite(probe).all():
-            raise ProblemError("problem.dynamics: is not finite at x = 0, u = 0")
+        xdot = ca.SX(xdot)
+        f = ca.Function("dynamics", [x, u], [xdot], ["x", "u"], ["xdot"])
+        # math.sin(symbol) does not raise: CasADi turns the symbol into the number NaN, which
+        # then sits in the expression as a constant
+        if any(f.instruction_id(k) == ca.OP_CONST and not np.isfinite(f.instruction_constant(k)) for k in range(f.n_instructions())):
+            raise ProblemError(f"problem.dynamics: contains a NaN or Inf constant (a numeric-only function such as math.sin "
+                               f"was applied to a CasADi symbol); {numeric_hint}")
+        self._probe_dynamics(f, ca.Function("dynamics_jac", [x, u], [ca.jacobian(xdot, ca.vertcat(x, u))]))
         return f
+
+    def _probe_dynamics(self, f: ca.Function, jac: ca.Function) -> None:
+        """Finite values and derivatives on points across the sampling box and the state box
+        (infinite state bounds fall back to the sampling box), with inputs across the input box."""
+        nx, nu = self.nx, self.nu
+        s_lo, s_hi = self.sample_center - self.sample_halfwidth, self.sample_center + self.sample_halfwidth
+        b_lo = np.where(np.isfinite(self.x_lb), self.x_lb, s_lo)
+        b_hi = np.where(np.isfinite(self.x_ub), self.x_ub, s_hi)
+        rng = np.random.default_rng(0)  # fixed: the same definition always passes or fails the same way
+        n = 64
+        xs = [self.x_ref, self.x_init, self.sample_center]
+        xs += list(rng.uniform(s_lo, s_hi, size=(n, nx))) + list(rng.uniform(b_lo, b_hi, size=(n, nx)))
+        us = [self.u_ref, self.u_ref, self.u_ref] + list(rng.uniform(self.u_lb, self.u_ub, size=(2 * n, nu)))
+        X, U = np.array(xs).T, np.array(us).T
+        values = np.asarray(f.map(X.shape[1])(X, U))
+        derivs = np.asarray(jac.map(X.shape[1])(X, U)).reshape(nx, -1, X.shape[1])
+        for what, arr in (("is not finite", values), ("has a non-finite derivative", derivs)):
+            bad = np.nonzero(~np.isfinite(arr.reshape(-1, X.shape[1])).all(axis=0))[0]
+            if bad.size:
+                j = int(bad[0])
+                where = "the reference/initial state" if j < 3 else ("the sampling box" if j < 3 + n else "the state box")
+                fmt = lambda v: "[" + ", ".join(f"{a:.4g}" for a in v) + "]"  # noqa: E731
+                raise ProblemError(f"problem.dynamics: {what} at x = {fmt(X[:, j])}, u = {fmt(U[:, j])} (a point of {where}); "
+                                   "the model must be finite on the state and input boxes")
 
     # ---- derived quantities -------------------------------------------------
     @property
@@ -202,11 +264,14 @@ class Problem:
         return ca.Function("step", [x, u], [xk], ["x", "u"], ["x_next"])
 
     def stage_cost(self, x: np.ndarray, u: np.ndarray) -> float:
-        return float(x @ self.Q @ x + u @ self.R @ u)
+        dx, du = np.asarray(x) - self.x_ref, np.asarray(u) - self.u_ref
+        return float(dx @ self.Q @ dx + du @ self.R @ du)
 
     def describe(self) -> dict:
-        """JSON-ready settings (everything but the dynamics' code), for manifests and data files."""
+        """The whole definition as JSON-ready data, the dynamics as CasADi's serialisation:
+        :meth:`from_description` rebuilds the same problem (same digest) in any process."""
         return {
+            "format": PROBLEM_FORMAT, "format_version": PROBLEM_FORMAT_VERSION,
             "name": self.name,
             "state_names": list(self.state_names),
             "input_names": list(self.input_names),
@@ -220,13 +285,74 @@ class Problem:
             "horizon": self.horizon, "short_horizon": self.short_horizon, "steps": self.steps,
             "sample_center": self.sample_center.tolist(),
             "sample_halfwidth": self.sample_halfwidth.tolist(),
+            "x_ref": self.x_ref.tolist(), "u_ref": self.u_ref.tolist(),
+            "state_units": None if self.state_units is None else list(self.state_units),
+            "input_units": None if self.input_units is None else list(self.input_units),
             "dynamics": self.dynamics.serialize(),
         }
+
+    def settings(self) -> dict:
+        """:meth:`describe` without the dynamics' code (for human-readable summaries)."""
+        return {k: v for k, v in self.describe().items() if k != "dynamics"}
+
+    @classmethod
+    def from_description(cls, description: dict, *, source: str = "the artefact") -> "Problem":
+        """Rebuild a problem from :meth:`describe` (as stored in data sets, networks and builds)."""
+        if not isinstance(description, dict) or description.get("format") != PROBLEM_FORMAT:
+            raise ProblemError(f"{source}: holds no nhcodegen problem description; remake it with this version")
+        version = description.get("format_version")
+        if version != PROBLEM_FORMAT_VERSION:
+            raise ProblemError(f"{source}: problem description version {version}, this nhcodegen reads "
+                               f"{PROBLEM_FORMAT_VERSION}; remake it with this version")
+        fields = {k: v for k, v in description.items() if k not in ("format", "format_version", "dynamics")}
+        try:
+            dynamics = ca.Function.deserialize(description["dynamics"])
+        except Exception as exc:
+            raise ProblemError(f"{source}: the stored dynamics cannot be read by CasADi {ca.__version__} "
+                               f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); remake it") from None
+        return cls(dynamics=dynamics, **fields)
+
+    def __reduce__(self):
+        # spawned workers receive the problem itself (the dynamics travel as CasADi's serialisation)
+        return (_from_description, (self.describe(),))
 
     def digest(self) -> str:
         """Content hash of the whole definition, dynamics included."""
         blob = json.dumps(self.describe(), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()
+
+
+def _from_description(description: dict) -> Problem:
+    return Problem.from_description(description)
+
+
+def unit_suffix(units: Sequence[str] | None) -> str:
+    """' [unit]' when every entry has the same known unit, else ''."""
+    if not units or len(set(units)) != 1 or not units[0]:
+        return ""
+    return f" [{units[0]}]"
+
+
+def as_problem(problem: "Problem | str | None") -> Problem:
+    """A Problem as given, or loaded from a spec string (built-in name or model file)."""
+    return problem if isinstance(problem, Problem) else load_problem(problem)
+
+
+def problem_label(problem: "Problem | str | None") -> str:
+    """How an artefact records where its problem came from: the built-in name, the model
+    file's absolute path (never relative to the working directory), or the Problem's name."""
+    if isinstance(problem, Problem):
+        return getattr(problem, "_source", problem.name)
+    if problem is None or problem in BUILTIN:
+        return problem or "pendulum"
+    return str(Path(problem).resolve())
+
+
+def check_same_problem(expected: Problem, given: Problem, artefact: str, given_from: str = "--problem") -> None:
+    """Refuse an artefact made for another problem, naming both digests."""
+    if expected.digest() != given.digest():
+        raise ProblemError(f"{artefact} was made for problem {expected.name!r} (digest {expected.digest()[:12]}), "
+                           f"{given_from} is {given.name!r} (digest {given.digest()[:12]}); use the matching problem or remake it")
 
 
 BUILTIN = ("pendulum",)
@@ -262,4 +388,5 @@ def load_problem(spec: str | None = None) -> Problem:
         raise ProblemError(f"--problem {spec}: problem() raised {type(exc).__name__}: {exc}") from None
     if not isinstance(result, Problem):
         raise ProblemError(f"--problem {spec}: problem() returned {type(result).__name__}, expected nhcodegen.Problem")
+    object.__setattr__(result, "_source", str(path.resolve()))  # provenance only: not part of the digest
     return result

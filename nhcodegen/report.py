@@ -116,7 +116,8 @@ def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, tit
 
 
 def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int | None = None,
-           progress: bool = False, cross: str | Path | None = None) -> dict[str, Any]:
+           progress: bool = False, cross: str | Path | None = None, problem=None) -> dict[str, Any]:
+    """``problem`` (optional) must be the one the build was made for (it is read from the build)."""
     build_dir = Path(build_dir)
     out_dir = Path(out_dir) if out_dir else build_dir / "report"
     try:
@@ -124,7 +125,7 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     except OSError as exc:
         raise NhError(f"-o {out_dir}: cannot create the report directory ({exc.strerror})") from None
     with CController(build_dir) as c:
-        problem, py = python_twin(build_dir, c.manifest)
+        problem, py = python_twin(build_dir, c.manifest, problem)
         steps = problem.steps if steps is None else steps
         ls = lockstep(problem, py, c, steps, progress)
         man = c.manifest

@@ -296,13 +296,12 @@ def _dataset(path: str):
 
 def task_train_seed(data_path: str, kind: str, train_spec: dict, seed: int) -> dict:
     """Train one seed: fit, R^2 / Assumption 1 on the validation split, closed-loop rank."""
-    from .problem import load_problem
     from .train import TrainSpec, closed_loop_rank, evaluate, features_labels, fit
 
     with _TASK_LOCK:
         spec = TrainSpec(**{**train_spec, "hidden": tuple(train_spec["hidden"])})
         data = _dataset(data_path)
-        problem = load_problem(data.meta["problem"])
+        problem = data.problem()
         x, y = features_labels(problem, data, kind, "train")
         t0 = time.perf_counter()
         net = fit(x, y, spec, seed)
@@ -529,7 +528,8 @@ class Study:
 
         spec = self.train_spec(kind)
         meta = {"kind": kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": self.problem.name,
-                "problem_digest": self.problem.digest(), "state_names": list(self.problem.state_names),
+                "problem_digest": self.problem.digest(), "problem_description": self.problem.describe(),
+                "state_names": list(self.problem.state_names),
                 "horizon": self.s.horizon, "tail": self.s.tail, "gamma": self.s.gamma,
                 "data_hash": self.data["content_hash"], "data_command": self.data.get("command"),
                 "train_command": self.command,

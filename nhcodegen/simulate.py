@@ -3,7 +3,7 @@
 The plant is integrated with the problem's own discrete step, never taken from the
 solver's predicted iterate. The trajectory cost is
 
-    J = sum_{t < T} x_t' Q x_t + u_t' R u_t
+    J = sum_{t < T} (x_t - x_ref)' Q (x_t - x_ref) + (u_t - u_ref)' R (u_t - u_ref)
 
 over the steps taken; the run stops at the first failed solve, and J sums the
 steps before it (ARCHITECTURE.md §1).
@@ -48,7 +48,7 @@ class ClosedLoop:
     @property
     def cost(self) -> float:
         p = self.problem
-        x, u = self.states[: self.steps_taken], self.inputs
+        x, u = self.states[: self.steps_taken] - p.x_ref, self.inputs - p.u_ref
         return float(np.einsum("ti,ij,tj->", x, p.Q, x) + np.einsum("ti,ij,tj->", u, p.R, u))
 
     @property

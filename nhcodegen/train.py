@@ -1,7 +1,8 @@
 """Training the tail networks with PyTorch (CPU), and choosing seeds by closed loop.
 
 * state:     x_M -> x_{M+1..N} (nx * tail outputs, stage-major)
-* cost:      x_M -> [sum_{k=M+1}^{N} x_k'Q x_k (x_N with P), sum_{k=M}^{N-1} u_k'R u_k]
+* cost:      x_M -> [sum_{k=M+1}^{N} x_k'Q x_k (x_N with P), sum_{k=M}^{N-1} u_k'R u_k],
+             x and u as deviations from the problem's reference (x_ref, u_ref)
 * imitation: x_0 -> u_0
 
 Inputs and outputs are standardised inside the model (saved with it), the loss is MSE
@@ -26,7 +27,7 @@ from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
 from .parallel import map_with_progress
 from .network import MLP
-from .problem import Problem, load_problem
+from .problem import Problem, as_problem, check_same_problem
 
 KIND_CONTROLLER = {"state": "nh", "cost": "cost", "imitation": "imitation"}
 
@@ -58,10 +59,11 @@ def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> t
     if kind == "state":
         return X[:, M], X[:, M + 1:].reshape(len(X), -1)
     if kind == "cost":
-        tail = X[:, M + 1:]
+        tail = X[:, M + 1:] - problem.x_ref
         state_cost = np.einsum("ski,ij,skj->s", tail[:, :-1], problem.Q, tail[:, :-1])
         state_cost += np.einsum("si,ij,sj->s", tail[:, -1], problem.P, tail[:, -1])
-        input_cost = np.einsum("ski,ij,skj->s", U[:, M:], problem.R, U[:, M:])
+        du = U[:, M:] - problem.u_ref
+        input_cost = np.einsum("ski,ij,skj->s", du, problem.R, du)
         return X[:, M], np.stack([state_cost, input_cost], axis=1)
     return X[:, 0], U[:, 0]
 
@@ -161,7 +163,7 @@ _W: dict[str, Any] = {}
 
 def _init(data_path: str, queue) -> None:
     data = load_dataset(data_path)
-    _W.update(data=data, problem=load_problem(data.meta["problem"]), queue=queue)
+    _W.update(data=data, problem=data.problem(), queue=queue)
 
 
 def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
@@ -186,14 +188,18 @@ def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
 
 
 def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
-          workers: int | None = None, progress: bool = True, command: str | None = None) -> dict[str, Any]:
+          workers: int | None = None, progress: bool = True, command: str | None = None,
+          problem: Problem | str | None = None) -> dict[str, Any]:
+    """Train ``seeds`` networks on a data set; the problem comes from the data set itself
+    (``problem``, if given, must be the same one)."""
     spec.check()
     if seeds < 1 or not 1 <= keep <= seeds:
         raise NhError(f"--seeds {seeds} --keep {keep}: need 1 <= keep <= seeds")
     data = load_dataset(data_path)
-    problem = load_problem(data.meta["problem"])
-    if problem.digest() != data.meta.get("problem_digest"):
-        raise NhError(f"data file {data_path}: was generated for a different definition of problem {problem.name!r}; regenerate it")
+    made_for = data.problem(f"data file {data_path}")
+    if problem is not None:
+        check_same_problem(made_for, as_problem(problem), f"data file {data_path}")
+    problem = made_for
     out_dir = Path(out_dir)
     ensure_writable_dir(out_dir, "-o")
     workers = min(seeds, workers or os.cpu_count() or 1)
@@ -224,7 +230,8 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     saved = []
     for rank, r in enumerate(kept):
         meta = {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
-                "problem_digest": problem.digest(), "state_names": list(problem.state_names),
+                "problem_digest": problem.digest(), "problem_description": problem.describe(),
+                "state_names": list(problem.state_names),
                 "horizon": data.horizon, "tail": data.tail, "gamma": data.meta["gamma"],
                 "data_hash": data.meta["content_hash"], "data_command": data.meta.get("command"),
                 "train_command": command, "training": {**dataclasses.asdict(spec), "seed": r["seed"], "seeds": seeds, "keep": keep,

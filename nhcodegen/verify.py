@@ -19,31 +19,43 @@ import numpy as np
 
 from .bind import CController
 from .errors import NhError
+from .codegen import NETWORK_FILE
 from .models import controller_network
-from .ocp import OCP, OCPSpec
-from .problem import load_problem
+from .network import load_network
+from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .problem import check_same_problem, unit_suffix
 from .simulate import run_closed_loop
 
 # Documented tolerances: a verify run fails when a measured difference exceeds one.
 TOLERANCES = {
-    "max_u0_diff": 1e-6,                  # N, at the same state
+    "max_u0_diff": 1e-6,                  # in the input's unit, at the same state
     "max_objective_rel_diff": 1e-8,       # at the same state
     "max_trajectory_diff": 1e-6,          # predicted states and inputs, scaled by max(1, |value|)
     "max_state_diff_closed_loop": 1e-5,   # the two closed loops, states
     "cost_rel_diff": 1e-4,                # closed-loop J
     "min_iterations_equal_fraction": 0.95,  # IPOPT 3.11 (C) vs CasADi's IPOPT (Python) may differ by one now and then
+    # share of the requested steps solved successfully by both sides in the lockstep: equal
+    # differences of a controller that solves nothing prove nothing
+    "min_solved_fraction": 0.5,
 }
 
 
-def python_twin(build_dir: Path, manifest: dict[str, Any]):
-    """The pure-Python controller built from the same settings (and the same network)."""
+def python_twin(build_dir: Path, manifest: dict[str, Any], problem=None):
+    """The pure-Python controller built from the same problem (stored in the manifest) and
+    the same network (the build's copy); ``problem``, if given, must be that problem."""
+    from .bind import build_problem
     from .controllers import PythonMPC
 
     s = manifest["settings"]
-    problem = load_problem(s["problem"])
-    if problem.digest() != manifest["problem_digest"]:
-        raise NhError(f"{build_dir}: built from a different definition of problem {problem.name!r}; rebuild it")
-    network = controller_network(problem, s["controller"], s["horizon"], s["tail"], s["model"])
+    made_for = build_problem(build_dir, manifest)
+    if problem is not None:
+        check_same_problem(made_for, problem, f"build {build_dir}")
+    problem = made_for
+    own = Path(build_dir) / NETWORK_FILE
+    if s["controller"] in NETWORK_KIND and own.is_file():
+        network = load_network(own, kind=NETWORK_KIND[s["controller"]])
+    else:
+        network = controller_network(problem, s["controller"], s["horizon"], s["tail"], s["model"])
     if network is not None:
         if network.digest() != manifest["network"]["digest"]:
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
@@ -62,6 +74,7 @@ class Lockstep:
     u0_diff: np.ndarray
     objective_rel_diff: np.ndarray
     trajectory_diff: np.ndarray
+    solved_both: np.ndarray  # both sides returned a successful solve at this step
 
 
 def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_first_on_odd: bool = True) -> Lockstep:
@@ -71,7 +84,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
     py.reset()
     c.reset()
     x = problem.x_init.copy()
-    rec: dict[str, list] = {k: [] for k in ("states", "c_time", "py_time", "c_iter", "py_iter", "same", "du", "dobj", "dtraj")}
+    rec: dict[str, list] = {k: [] for k in ("states", "c_time", "py_time", "c_iter", "py_iter", "same", "du", "dobj", "dtraj", "ok")}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -90,6 +103,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
         rec["c_iter"].append(i_c.iterations)
         rec["py_iter"].append(i_py.iterations)
         rec["same"].append(i_c.success == i_py.success)
+        rec["ok"].append(i_c.success and i_py.success)
         rec["du"].append(float(np.max(np.abs(u_c - u_py))))
         rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
         pred_c = c.predicted()
@@ -111,7 +125,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
         bar.close()
     return Lockstep(np.array(rec["states"]), np.array(rec["c_time"]), np.array(rec["py_time"]), np.array(rec["c_iter"]),
                     np.array(rec["py_iter"]), np.array(rec["same"]), np.array(rec["du"]), np.array(rec["dobj"]),
-                    np.array(rec["dtraj"]))
+                    np.array(rec["dtraj"]), np.array(rec["ok"], dtype=bool))
 
 
 def _set_options(c: CController, options: dict[str, float]) -> None:
@@ -120,11 +134,12 @@ def _set_options(c: CController, options: dict[str, float]) -> None:
             raise NhError(f"{c.build_dir}: the controller rejected option {name} = {value}; rebuild it")
 
 
-def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False) -> dict[str, Any]:
+def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False, problem=None) -> dict[str, Any]:
+    """Lockstep and closed-loop comparison; ``problem`` (optional) must be the build's."""
     build_dir = Path(build_dir)
     c = CController(build_dir)
     try:
-        problem, py = python_twin(build_dir, c.manifest)
+        problem, py = python_twin(build_dir, c.manifest, problem)
         steps = problem.steps if steps is None else steps
         if steps < 1:
             raise NhError(f"--steps {steps}: must be a positive integer")
@@ -143,7 +158,9 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
     state_diff = float(np.max(np.abs(loop_py.states[:n] - loop_c.states[:n])))
     cost_rel = abs(loop_c.cost - loop_py.cost) / max(1e-12, abs(loop_py.cost))
     result = {
-        "build": str(build_dir), "controller": c.name, "horizon": c.horizon, "tail": c.tail, "steps": len(ls.states),
+        "build": str(build_dir), "problem": problem.name, "input_unit": unit_suffix(problem.input_units).strip(" []"),
+        "controller": c.name, "horizon": c.horizon, "tail": c.tail, "steps": len(ls.states), "steps_requested": steps,
+        "solved_both_steps": int(ls.solved_both.sum()), "solved_fraction": float(ls.solved_both.sum()) / steps,
         "same_status_every_step": bool(ls.same_status.all()),
         "max_u0_diff": float(ls.u0_diff.max()), "max_objective_rel_diff": float(ls.objective_rel_diff.max()),
         "max_trajectory_diff": float(ls.trajectory_diff.max()),
@@ -159,6 +176,10 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         failures.append("iterations_equal_fraction")
     if not result["same_status_every_step"]:
         failures.append("same_status_every_step")
+    if result["solved_fraction"] < TOLERANCES["min_solved_fraction"]:
+        failures.append("solved_fraction")
+        result["why"] = (f"only {result['solved_both_steps']} of {steps} steps were solved successfully by both controllers "
+                         f"(at least {TOLERANCES['min_solved_fraction']:.0%} needed): equal results of failed solves prove nothing")
     if loop_c.feasible != loop_py.feasible or loop_c.first_failure_step != loop_py.first_failure_step:
         failures.append("feasibility")
     result["failed_checks"] = failures
@@ -168,9 +189,11 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
 
 def format_table(r: dict[str, Any]) -> str:
     tol = r["tolerances"]
+    unit = f" [{r['input_unit']}]" if r.get("input_unit") else ""
     rows = [
+        ("steps solved by both (fraction)", f"{r['solved_fraction']:.3f}", f">= {tol['min_solved_fraction']}"),
         ("status equal every step", str(r["same_status_every_step"]), "True"),
-        ("max |u0_C - u0_Py| [N]", f"{r['max_u0_diff']:.3e}", f"{tol['max_u0_diff']:.0e}"),
+        (f"max |u0_C - u0_Py|{unit}", f"{r['max_u0_diff']:.3e}", f"{tol['max_u0_diff']:.0e}"),
         ("max objective rel. diff", f"{r['max_objective_rel_diff']:.3e}", f"{tol['max_objective_rel_diff']:.0e}"),
         ("max predicted traj. diff (scaled)", f"{r['max_trajectory_diff']:.3e}", f"{tol['max_trajectory_diff']:.0e}"),
         ("iterations equal (fraction)", f"{r['iterations_equal_fraction']:.3f}", f">= {tol['min_iterations_equal_fraction']}"),
@@ -182,6 +205,8 @@ def format_table(r: dict[str, Any]) -> str:
              f"{'check':<32}{'measured':>26}{'tolerance':>12}"]
     lines += [f"{a:<32}{b:>26}{c:>12}" for a, b, c in rows]
     lines.append("PASSED" if r["passed"] else f"FAILED: {', '.join(r['failed_checks'])}")
+    if r.get("why"):
+        lines.append(r["why"])
     return "\n".join(lines)
 
 

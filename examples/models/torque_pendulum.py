@@ -27,6 +27,8 @@ def problem() -> Problem:
         name="torque_pendulum",
         state_names=("theta", "omega"),
         input_names=("torque",),
+        state_units=("rad", "rad/s"),
+        input_units=("N m",),
         dynamics=dynamics,
         ts=0.05,
         substeps=2,

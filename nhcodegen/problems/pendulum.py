@@ -33,6 +33,8 @@ def problem() -> Problem:
         name="pendulum",
         state_names=("p", "theta", "v", "omega"),
         input_names=("F",),
+        state_units=("m", "rad", "m/s", "rad/s"),
+        input_units=("N",),
         dynamics=dynamics,
         ts=0.02,
         substeps=4,
