@@ -21,9 +21,32 @@ from .errors import NhError
 from .models import controller_network
 from .network import MLP
 from .ocp import OCP, OCPSpec
-from .problem import as_problem
+from .problem import as_problem, check_network_problem
 
 ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
+PKG_CONFIG_FILE = "nhmpc.pc"
+
+
+def pkg_config(out_dir: Path, settings: codegen.BuildSettings, problem_name: str) -> str:
+    """The link line of a build as a pkg-config file (``pkg-config --cflags --libs DIR/nhmpc.pc``):
+    the controller, IPOPT, the C++ runtime of the IPOPT adapter and libm; for a cross build
+    also the sysroot and the -rpath-link that lets the linker find IPOPT's own libraries."""
+    head = [f"# {settings.controller} controller (horizon {settings.horizon}, tail {settings.tail}) of problem "
+            f"{problem_name}, target {settings.target}",
+            "#   cc -std=c99 app.c $(pkg-config --cflags --libs " + str(out_dir / PKG_CONFIG_FILE) + ") -o app",
+            f"prefix={out_dir}"]
+    if settings.target == "native":
+        include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin")
+        cflags, libs = f"-I${{prefix}} -I{include}", "${prefix}/libnhmpc.a -lipopt -lstdc++ -lm"
+    else:
+        target = targets.get(settings.target)
+        head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
+        head.append(f"sysroot={targets.sysroot()}")
+        libdirs = ":".join(f"${{sysroot}}{d}" for d in ("/usr/lib", f"/usr/lib/{target.triple}", f"/lib/{target.triple}"))
+        cflags = "-I${prefix} --sysroot=${sysroot} -I${sysroot}/usr/include/coin"
+        libs = f"${{prefix}}/libnhmpc.a --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
+    return "\n".join([*head, "", "Name: nhmpc", f"Description: nhcodegen controller for problem {problem_name}",
+                      f"Version: {codegen.__version__}", f"Cflags: {cflags}", f"Libs: {libs}", ""])
 
 
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
@@ -31,6 +54,8 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     if settings.controller == "imitation":
         raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
+    if network is not None:
+        check_network_problem(network.metadata, problem, f"--model {settings.model}")
     spec = OCPSpec(settings.controller, settings.horizon, settings.tail, settings.gamma)
     return OCP(problem, spec, network), network
 
@@ -110,6 +135,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             shutil.rmtree(build_dir, ignore_errors=True)
         man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
         man["target"] = targets.describe(settings.target)
+        (tmp / PKG_CONFIG_FILE).write_text(pkg_config(out_dir, settings, ocp.problem.name))
         (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
         # swap in the finished tree: the old one is removed only once the new one is in place
@@ -124,5 +150,5 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"output": str(out_dir), "skipped": False, "input_hash": digest, "seconds": time.perf_counter() - t0,
-            "generate_seconds": t_gen, "artifacts": man["artifacts"], "kkt_solver": man["ocp"]["kkt_solver"],
+            "generate_seconds": t_gen, "artifacts": man["artifacts"], "pkg_config": str(out_dir / PKG_CONFIG_FILE), "kkt_solver": man["ocp"]["kkt_solver"],
             "kkt_solver_reason": man["ocp"]["kkt_solver_reason"]}

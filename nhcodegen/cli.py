@@ -33,6 +33,11 @@ def _add_problem(p: argparse.ArgumentParser, made_for: str | None = None) -> Non
                    help=f"built-in problem name or a Python model file defining problem() (default: {default})")
 
 
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars only on a terminal (a log gets none) or when asked with --progress."""
+    return bool(getattr(args, "progress", False)) or (not getattr(args, "json", False) and sys.stderr.isatty())
+
+
 def _problem_of(args: argparse.Namespace, made_for, artefact: str):
     """The problem an artefact was made for; an explicit --problem must be the same one."""
     from .problem import check_same_problem, load_problem
@@ -143,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="models", help="output directory")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 
+    for name in ("simulate", "datagen", "verify", "report", "robustness", "train"):
+        sub.choices[name].add_argument("--progress", action="store_true",
+                                       help="show progress bars on stderr even when it is not a terminal")
+
     p = sub.add_parser("reproduce", help="run the paper's whole study (Tables II-III, Figs. 2-4) and write a report", formatter_class=fmt)
     p.add_argument("-o", "--output", default="report", help="report directory (report.md, report.json, PNGs; cache/ inside)")
     p.add_argument("--quick", action="store_true", help="the same pipeline at small sizes (minutes): 600 + 200 samples, 2 seeds keep 1, 100 epochs, N in {20, 27, 30}")
@@ -227,7 +236,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     steps = problem.steps if args.steps is None else args.steps
     if steps < 1:
         raise NhError(f"--steps {steps}: must be a positive integer")
-    result = run_closed_loop(problem, controller, steps=steps, progress=not args.json and sys.stderr.isatty())
+    result = run_closed_loop(problem, controller, steps=steps, progress=_progress(args))
     summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)
     if summary["steps_taken"] == 0:
         summary["cost"] = None  # no step, no cost: 0.0 would read as a perfect run
@@ -271,7 +280,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
-    result = generate(spec, out, workers=args.workers, progress=sys.stderr.isatty() or not args.json,
+    result = generate(spec, out, workers=args.workers, progress=_progress(args),
                       command=_fmt_command(args.argv), engine=args.engine)
     if args.json:
         print(json.dumps(result))
@@ -314,7 +323,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from .problem import load_problem
 
     given = None if args.problem is None else load_problem(args.problem)
-    result = verify(args.build, args.steps, progress=not args.json and sys.stderr.isatty(), problem=given)
+    result = verify(args.build, args.steps, progress=_progress(args), problem=given)
     print(json.dumps(result) if args.json else format_table(result))
     return 0 if result["passed"] else 3
 
@@ -326,7 +335,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from .problem import load_problem
 
     given = None if args.problem is None else load_problem(args.problem)
-    r = report(args.build, args.output, args.steps, progress=not args.json and sys.stderr.isatty(), cross=args.cross,
+    r = report(args.build, args.output, args.steps, progress=_progress(args), cross=args.cross,
                problem=given)
     if args.json:
         print(json.dumps(r))
@@ -369,7 +378,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         for c in ctrls.values():
             if not hasattr(c, "set_option") or c.set_option("max_wall_time", args.max_wall_time) != 0:
                 raise NhError(f"--max-wall-time {args.max_wall_time}: needs --backend c and a positive value")
-    r = run(problem, ctrls, args.starts, args.seed, args.steps, progress=not args.json)
+    r = run(problem, ctrls, args.starts, args.seed, args.steps, progress=_progress(args))
     for c in ctrls.values():
         getattr(c, "close", lambda: None)()
     print(json.dumps(r) if args.json else format_table(r))
@@ -386,7 +395,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
-                   progress=not args.json, command=_fmt_command(args.argv), problem=args.problem)
+                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem)
     if args.json:
         print(json.dumps(report))
         return 0

@@ -127,6 +127,10 @@ def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: s
     from .ocp import OCPSpec
 
     network = controller_network(problem, ctrl, horizon, tail, model)
+    if network is not None:
+        from .problem import check_network_problem
+
+        check_network_problem(network.metadata, problem, f"--model {model}")
     if ctrl == "imitation":
         return ImitationController(problem, network), network
     return PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), network), warm_start=warm_start), network

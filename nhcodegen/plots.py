@@ -29,13 +29,18 @@ def plot_closed_loops(results: Sequence, path: str | Path, title: str = "") -> P
             axes[problem.nx + j].step(tu, r.inputs[:, j], where="post", label=label)
         ts = np.arange(len(r.solve_time)) * problem.ts
         axes[-1].plot(ts, r.solve_time * 1e3, label=label)
+    unit = lambda units, i: f" [{units[i]}]" if units and units[i] else ""  # noqa: E731
     for i, name in enumerate(problem.state_names):
-        axes[i].set_ylabel(name)
+        axes[i].set_ylabel(name + unit(problem.state_units, i))
+        if problem.x_ref[i]:
+            axes[i].axhline(problem.x_ref[i], color="grey", linestyle="--", linewidth=0.8)
     for j, name in enumerate(problem.input_names):
         ax = axes[problem.nx + j]
-        ax.set_ylabel(name)
+        ax.set_ylabel(name + unit(problem.input_units, j))
         for b in (problem.u_lb[j], problem.u_ub[j]):
             ax.axhline(b, color="grey", linestyle=":", linewidth=0.8)
+        if problem.u_ref[j]:
+            ax.axhline(problem.u_ref[j], color="grey", linestyle="--", linewidth=0.8)
     axes[-1].set_ylabel("solve [ms]")
     axes[-1].set_yscale("log")
     axes[-1].set_xlabel("time [s]")

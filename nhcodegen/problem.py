@@ -83,7 +83,7 @@ class Problem:
     states and inputs. u_ref is also the input applied when a solve fails with no plan left.
     horizon: baseline horizon N; short_horizon: M; ts: sampling time; substeps: RK4
     substeps per interval. sample_center/sample_halfwidth: the box that data
-    generation draws fresh initial states from (centre default: x_ref).
+    generation draws fresh initial states from (centre default: x_ref, clipped to the state box).
     state_units/input_units: optional unit strings, for tables and plots.
     """
 
@@ -154,14 +154,12 @@ class Problem:
                 if isinstance(units, str) or len(units) != len(names) or not all(isinstance(x, str) for x in units):
                     raise ProblemError(f"problem.{field}: must be {len(names)} strings (one per name), got {units!r}")
                 set_(field, tuple(units))
-        for field, n, lo, hi in (("x_ref", nx, self.x_lb, self.x_ub), ("u_ref", nu, self.u_lb, self.u_ub)):
+        # a reference outside the boxes is allowed (a state with zero weight may be fixed
+        # elsewhere); the controller then regulates to the nearest reachable point
+        for field, n in (("x_ref", nx), ("u_ref", nu)):
             ref = _as_vector(np.zeros(n) if getattr(self, field) is None else getattr(self, field), n, field)
             if not np.isfinite(ref).all():
                 raise ProblemError(f"problem.{field}: must be finite")
-            outside = np.nonzero((ref < lo) | (ref > hi))[0]
-            if outside.size:
-                i = int(outside[0])
-                raise ProblemError(f"problem.{field}: value {ref[i]:g} at index {i} lies outside its box [{lo[i]:g}, {hi[i]:g}]")
             set_(field, ref)
         x0 = _as_vector(self.x_init, nx, "x_init")
         if not np.isfinite(x0).all():
@@ -172,7 +170,7 @@ class Problem:
             raise ProblemError(f"problem.x_init: {self.state_names[i]} = {x0[i]:g} lies outside the state box "
                                f"[{self.x_lb[i]:g}, {self.x_ub[i]:g}]; move x_init or widen x_lb/x_ub")
         set_("x_init", x0)
-        center = self.x_ref if self.sample_center is None else self.sample_center
+        center = np.clip(self.x_ref, self.x_lb, self.x_ub) if self.sample_center is None else self.sample_center
         half = self.sample_halfwidth
         if half is None:
             half = np.where(np.isfinite(self.x_ub - self.x_lb), 0.25 * (self.x_ub - self.x_lb) / 2, 1.0)
@@ -353,6 +351,14 @@ def check_same_problem(expected: Problem, given: Problem, artefact: str, given_f
     if expected.digest() != given.digest():
         raise ProblemError(f"{artefact} was made for problem {expected.name!r} (digest {expected.digest()[:12]}), "
                            f"{given_from} is {given.name!r} (digest {given.digest()[:12]}); use the matching problem or remake it")
+
+
+def check_network_problem(metadata: dict, problem: Problem, artefact: str) -> None:
+    """Refuse a network trained for another problem (networks that carry a description only:
+    older files recorded a digest of an earlier description format)."""
+    if "problem_description" in metadata and metadata.get("problem_digest") != problem.digest():
+        raise ProblemError(f"{artefact} was trained for problem {metadata.get('problem')!r} (digest {str(metadata.get('problem_digest'))[:12]}), "
+                           f"not for {problem.name!r} (digest {problem.digest()[:12]}); pass its own problem or train one")
 
 
 BUILTIN = ("pendulum",)

@@ -34,9 +34,10 @@ TOLERANCES = {
     "max_state_diff_closed_loop": 1e-5,   # the two closed loops, states
     "cost_rel_diff": 1e-4,                # closed-loop J
     "min_iterations_equal_fraction": 0.95,  # IPOPT 3.11 (C) vs CasADi's IPOPT (Python) may differ by one now and then
-    # share of the requested steps solved successfully by both sides in the lockstep: equal
-    # differences of a controller that solves nothing prove nothing
-    "min_solved_fraction": 0.5,
+    # share of the compared lockstep steps (up to and including the first failed Python solve)
+    # solved successfully by both sides: equal results of failed solves prove nothing. 0.9
+    # needs at least 9 successful steps before a closed loop that turns infeasible
+    "min_solved_fraction": 0.9,
 }
 
 
@@ -160,7 +161,7 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
     result = {
         "build": str(build_dir), "problem": problem.name, "input_unit": unit_suffix(problem.input_units).strip(" []"),
         "controller": c.name, "horizon": c.horizon, "tail": c.tail, "steps": len(ls.states), "steps_requested": steps,
-        "solved_both_steps": int(ls.solved_both.sum()), "solved_fraction": float(ls.solved_both.sum()) / steps,
+        "solved_both_steps": int(ls.solved_both.sum()), "solved_fraction": float(ls.solved_both.mean()),
         "same_status_every_step": bool(ls.same_status.all()),
         "max_u0_diff": float(ls.u0_diff.max()), "max_objective_rel_diff": float(ls.objective_rel_diff.max()),
         "max_trajectory_diff": float(ls.trajectory_diff.max()),
@@ -178,8 +179,9 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         failures.append("same_status_every_step")
     if result["solved_fraction"] < TOLERANCES["min_solved_fraction"]:
         failures.append("solved_fraction")
-        result["why"] = (f"only {result['solved_both_steps']} of {steps} steps were solved successfully by both controllers "
-                         f"(at least {TOLERANCES['min_solved_fraction']:.0%} needed): equal results of failed solves prove nothing")
+        result["why"] = (f"only {result['solved_both_steps']} of {len(ls.states)} compared steps ({steps} requested) were solved "
+                         f"successfully by both controllers (at least {TOLERANCES['min_solved_fraction']:.0%} needed): "
+                         "equal results of failed solves prove nothing")
     if loop_c.feasible != loop_py.feasible or loop_c.first_failure_step != loop_py.first_failure_step:
         failures.append("feasibility")
     result["failed_checks"] = failures

@@ -99,3 +99,19 @@ def test_bind_refuses_cross_build(builds):
 
     with pytest.raises(NhError, match="cross-compiled for aarch64-linux-gnu"):
         CController(builds[TARGET])
+
+
+def test_cross_link_line_from_pkg_config(builds, tmp_path):
+    """The cross build's nhmpc.pc alone links an arm64 program (sysroot, -rpath-link) that runs under qemu."""
+    a64 = builds[TARGET]
+    flags = subprocess.run(["pkg-config", "--cflags", "--libs", str(a64 / "nhmpc.pc")], capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert any(f.startswith("--sysroot=") for f in flags) and any("-rpath-link" in f for f in flags)
+    app = tmp_path / "app.c"
+    app.write_text('#include <stdio.h>\n#include "nhmpc.h"\nint main(void)\n{\n    static const double x0[NHMPC_NX] = {0};\n'
+                   '    double u[NHMPC_NU];\n    nhmpc_solver *s;\n    nhmpc_info info;\n    if (nhmpc_init(&s) != NHMPC_OK) return 2;\n'
+                   '    printf("%d\\n", nhmpc_solve(s, x0, u, &info));\n    nhmpc_free(s);\n    return 0;\n}\n')
+    subprocess.run([f"{TARGET}-gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", str(app), *flags,
+                    "-o", str(a64 / "app")], check=True, capture_output=True, text=True)
+    assert targets.elf_machine(a64 / "app") == targets.EM_AARCH64
+    assert targets.run_under_qemu(a64, program="app").strip() == "0"

@@ -72,6 +72,10 @@ def _kwargs(**changes):
     (dict(x_init=[0.5]), "problem.x_init"),
     (dict(u_lb=[-math.inf]), "problem.u_lb"),
     (dict(dynamics=lambda x, u: 1 / 0), "problem.dynamics"),
+    (dict(x_init=[1.5, 0]), "problem.x_init"),
+    (dict(x_ref=[0, float("nan")]), "problem.x_ref"),
+    (dict(u_ref=[float("inf")]), "problem.u_ref"),
+    (dict(input_units=("N", "m")), "problem.input_units"),
 ])
 def test_invalid_definitions_name_the_field(changes, field):
     with pytest.raises(ProblemError) as exc:
@@ -79,6 +83,51 @@ def test_invalid_definitions_name_the_field(changes, field):
     message = str(exc.value)
     assert message.startswith(field), message
     assert "\n" not in message
+
+
+def test_numeric_only_dynamics_say_use_casadi():
+    """math.sin on a CasADi symbol does not raise: it yields NaN, which must be named as such."""
+    for dyn in (lambda x, u: ca.vertcat(x[1], math.sin(x[0]) + u[0]), lambda x, u: ca.vertcat(x[1], np.float64(x[0]) + u[0])):
+        with pytest.raises(ProblemError) as exc:
+            Problem(**_kwargs(dynamics=dyn))
+        assert "use CasADi functions" in str(exc.value) and "math" in str(exc.value), exc.value
+
+
+@pytest.mark.parametrize("dyn, where", [
+    (lambda x, u: ca.vertcat(x[1], ca.sqrt(x[0] + 0.5) + u[0]), "box"),         # NaN for a < -0.5: in both boxes
+    (lambda x, u: ca.vertcat(x[1], ca.log(1 + 100 * x[0] ** 2) * u[0]), None),  # finite everywhere: passes
+    (lambda x, u: ca.vertcat(x[1], ca.sqrt(x[0] ** 2 + x[1] ** 2) + u[0]), "derivative"),  # finite; derivative NaN at 0
+])
+def test_dynamics_probed_across_the_boxes(dyn, where):
+    if where is None:
+        Problem(**_kwargs(dynamics=dyn))
+        return
+    with pytest.raises(ProblemError) as exc:
+        Problem(**_kwargs(dynamics=dyn, x_init=[0.0, 0.0]))
+    assert str(exc.value).startswith("problem.dynamics") and where in str(exc.value), exc.value
+
+
+def test_reference_defaults_and_deviation_cost():
+    p = Problem(**_kwargs())
+    np.testing.assert_array_equal(p.x_ref, [0, 0])
+    np.testing.assert_array_equal(p.u_ref, [0])
+    q = Problem(**_kwargs(x_ref=[0.2, 0], u_ref=[0.5], Q=[2, 1], R=[3]))
+    np.testing.assert_array_equal(q.sample_center, [0.2, 0])  # data are drawn around the reference
+    assert q.stage_cost(np.array([0.2, 0]), np.array([0.5])) == 0.0
+    assert q.stage_cost(np.array([0.7, 1]), np.array([0.0])) == pytest.approx(2 * 0.25 + 1 + 3 * 0.25)
+
+
+def test_description_round_trip_and_version(pendulum):
+    import json
+    import pickle
+
+    d = json.loads(json.dumps(pendulum.describe()))
+    assert Problem.from_description(d).digest() == pendulum.digest()
+    assert pickle.loads(pickle.dumps(pendulum)).digest() == pendulum.digest()
+    for bad, fragment in ((dict(d, format_version=99), "version 99"), ({"name": "x"}, "no nhcodegen problem"),
+                          (dict(d, dynamics="garbage"), "cannot be read")):
+        with pytest.raises(ProblemError, match=fragment):
+            Problem.from_description(bad, source="data set d.npz")
 
 
 def test_valid_toy_problem_and_digest():
