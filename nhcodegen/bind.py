@@ -29,7 +29,7 @@ SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
 _SOLVE_LOCK = threading.Lock()
 
 
-def _read_manifest(build_dir: Path) -> dict[str, Any]:
+def read_manifest(build_dir: Path) -> dict[str, Any]:
     path = build_dir / "manifest.json"
     if not path.is_file():
         raise NhError(f"--build {build_dir}: no manifest.json; make the directory with nhcodegen build")
@@ -56,7 +56,7 @@ def build_problem(build_dir: Path, man: dict[str, Any]):
 def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
-    man = _read_manifest(build_dir)
+    man = read_manifest(build_dir)
     target = (man.get("target") or {}).get("name", "native")
     if target != "native":
         raise NhError(f"--build {build_dir}: was cross-compiled for {target} and cannot load into this Python; "
@@ -103,7 +103,7 @@ class CController:
 
     def __init__(self, build_dir: str | Path):
         self.build_dir = Path(build_dir)
-        self.manifest = _read_manifest(self.build_dir)
+        self.manifest = read_manifest(self.build_dir)
         self.module = compile_module(self.build_dir)
         self.ffi, self.lib = self.module.ffi, self.module.lib
         ocp = self.manifest["ocp"]

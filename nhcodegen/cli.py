@@ -318,9 +318,8 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 @command("verify")
 def cmd_verify(args: argparse.Namespace) -> int:
-    from .verify import format_table, verify
-
     from .problem import load_problem
+    from .verify import format_table, verify
 
     given = None if args.problem is None else load_problem(args.problem)
     result = verify(args.build, args.steps, progress=_progress(args), problem=given)
@@ -330,9 +329,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 @command("report")
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import report
-
     from .problem import load_problem
+    from .report import report
 
     given = None if args.problem is None else load_problem(args.problem)
     r = report(args.build, args.output, args.steps, progress=_progress(args), cross=args.cross,

@@ -223,9 +223,11 @@ class Problem:
         b_hi = np.where(np.isfinite(self.x_ub), self.x_ub, s_hi)
         rng = np.random.default_rng(0)  # fixed: the same definition always passes or fails the same way
         n = 64
-        xs = [self.x_ref, self.x_init, self.sample_center]
+        # the reference may lie outside the boxes (a fixed state): probe its nearest point inside
+        xs = [np.clip(self.x_ref, self.x_lb, self.x_ub), self.x_init, self.sample_center]
         xs += list(rng.uniform(s_lo, s_hi, size=(n, nx))) + list(rng.uniform(b_lo, b_hi, size=(n, nx)))
-        us = [self.u_ref, self.u_ref, self.u_ref] + list(rng.uniform(self.u_lb, self.u_ub, size=(2 * n, nu)))
+        u_ref = np.clip(self.u_ref, self.u_lb, self.u_ub)
+        us = [u_ref, u_ref, u_ref] + list(rng.uniform(self.u_lb, self.u_ub, size=(2 * n, nu)))
         X, U = np.array(xs).T, np.array(us).T
         values = np.asarray(f.map(X.shape[1])(X, U))
         derivs = np.asarray(jac.map(X.shape[1])(X, U)).reshape(nx, -1, X.shape[1])

@@ -120,6 +120,11 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     """``problem`` (optional) must be the one the build was made for (it is read from the build)."""
     build_dir = Path(build_dir)
     out_dir = Path(out_dir) if out_dir else build_dir / "report"
+    if problem is not None:  # refuse before anything is written
+        from .bind import build_problem, read_manifest
+        from .problem import check_same_problem
+
+        check_same_problem(build_problem(build_dir, read_manifest(build_dir)), problem, f"build {build_dir}")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

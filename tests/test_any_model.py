@@ -83,11 +83,12 @@ def test_c_and_python_closed_loops_and_verify_without_problem(pipeline, quad):
 def test_an_artefact_for_another_problem_is_refused(pipeline, quad):
     work, elsewhere, _ = pipeline
     for argv in (["verify", work / "nh"], ["simulate", "--backend", "c", "--build", work / "nh"],
-                 ["train", "--data", work / "quad.npz", "-o", elsewhere / "m"]):
+                 ["report", work / "nh", "-o", elsewhere / "r"], ["train", "--data", work / "quad.npz", "-o", elsewhere / "m"]):
         proc = run_cli(*argv, "--problem", "pendulum", cwd=elsewhere)
         assert proc.returncode == 1, proc.stderr
         err = proc.stderr.strip()
         assert len(err.splitlines()) == 1 and quad.digest()[:12] in err and load_problem().digest()[:12] in err, err
+    assert not (elsewhere / "r").exists() and not (elsewhere / "m").exists()  # refused before writing anything
 
 
 DRIFT = """
