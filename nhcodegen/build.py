@@ -27,14 +27,15 @@ ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
 PKG_CONFIG_FILE = "nhmpc.pc"
 
 
-def pkg_config(out_dir: Path, settings: codegen.BuildSettings, problem_name: str) -> str:
+def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
     """The link line of a build as a pkg-config file (``pkg-config --cflags --libs DIR/nhmpc.pc``):
     the controller, IPOPT, the C++ runtime of the IPOPT adapter and libm; for a cross build
-    also the sysroot and the -rpath-link that lets the linker find IPOPT's own libraries."""
+    also the sysroot and the -rpath-link that lets the linker find IPOPT's own libraries.
+    Paths are relative to the file itself (``${pcfiledir}``): the build directory can move."""
     head = [f"# {settings.controller} controller (horizon {settings.horizon}, tail {settings.tail}) of problem "
             f"{problem_name}, target {settings.target}",
-            "#   cc -std=c99 app.c $(pkg-config --cflags --libs " + str(out_dir / PKG_CONFIG_FILE) + ") -o app",
-            f"prefix={out_dir}"]
+            f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{PKG_CONFIG_FILE}) -o app",
+            "prefix=${pcfiledir}"]
     if settings.target == "native":
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin")
         cflags, libs = f"-I${{prefix}} -I{include}", "${prefix}/libnhmpc.a -lipopt -lstdc++ -lm"
@@ -135,7 +136,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             shutil.rmtree(build_dir, ignore_errors=True)
         man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
         man["target"] = targets.describe(settings.target)
-        (tmp / PKG_CONFIG_FILE).write_text(pkg_config(out_dir, settings, ocp.problem.name))
+        (tmp / PKG_CONFIG_FILE).write_text(pkg_config(settings, ocp.problem.name))
         (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
         # swap in the finished tree: the old one is removed only once the new one is in place

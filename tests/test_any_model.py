@@ -187,8 +187,11 @@ def test_link_line_from_the_build_and_cmake_route(pipeline, quad, tmp_path):
     top-level CMake takes a non-pendulum build and leaves the cart-pole example out."""
     import subprocess
 
+    import shutil
+
     work = pipeline[0]
-    pc = work / "nh" / "nhmpc.pc"
+    moved = shutil.copytree(work / "nh", tmp_path / "moved")  # the file's paths are relative to itself
+    pc = moved / "nhmpc.pc"
     flags = subprocess.run(["pkg-config", "--cflags", "--libs", str(pc)], capture_output=True, text=True, check=True).stdout.split()
     (tmp_path / "app.c").write_text(APP)
     subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", str(tmp_path / "app.c"), *flags,
