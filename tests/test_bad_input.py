@@ -28,6 +28,15 @@ def _files(tmp_path):
         "def problem():\n    return Problem(name='toy', state_names=('x', 'v'), input_names=('u',),\n"
         "        dynamics=lambda x, u: ca.vertcat(x[1], u[0], x[0]), ts=0.1, Q=[1, 1], R=[1], x_lb=[-1, -1], x_ub=[1, 1],\n"
         "        u_lb=[-1], u_ub=[1], x_init=[0, 0])\n")
+    for name, dyn, extra in (("math_sin", "ca.vertcat(x[1], math.sin(x[0]) + u[0])", "x_init=[0, 0]"),
+                             ("nan_part", "ca.vertcat(x[1], ca.sqrt(x[0] + 0.5) + u[0])", "x_init=[0, 0]"),
+                             ("no_tail", "ca.vertcat(x[1], u[0])", "x_init=[0, 0], horizon=4, short_horizon=4"),
+                             ("init_outside", "ca.vertcat(x[1], u[0])", "x_init=[2, 0]")):
+        (tmp_path / f"{name}.py").write_text(
+            "import math\nimport casadi as ca\nfrom nhcodegen import Problem\n"
+            "def problem():\n    return Problem(name='toy', state_names=('x', 'v'), input_names=('u',),\n"
+            f"        dynamics=lambda x, u: {dyn}, ts=0.1, Q=[1, 1], R=[1], x_lb=[-1, -1], x_ub=[1, 1],\n"
+            f"        u_lb=[-1], u_ub=[1], {extra})\n")
     (tmp_path / "notadir").write_text("x")
     (tmp_path / "nomanifest").mkdir()
     (tmp_path / "badmanifest").mkdir()
@@ -64,6 +73,12 @@ CASES = [
     ("c backend without build", ["simulate", "--backend", "c"], "--build DIR", None),
     ("bad hidden layers", ["train", "--data", "{t}/data.npz", "--hidden", "32,,32"], "--hidden", None),
     ("zero steps", ["simulate", "--steps", "0"], "--steps 0", None),
+    ("math.sin on a symbol", ["simulate", "--problem", "{t}/math_sin.py"], "use CasADi functions", None),
+    ("dynamics NaN in part of the box", ["build", "--problem", "{t}/nan_part.py", "--controller", "short", "-o", "{t}/out8"],
+     "problem.dynamics: is not finite at x = [", "{t}/out8"),
+    ("x_init outside the state box", ["simulate", "--problem", "{t}/init_outside.py"], "problem.x_init: x = 2 lies outside", None),
+    ("datagen default tail empty", ["datagen", "--problem", "{t}/no_tail.py", "--samples", "5", "-o", "{t}/d4.npz"],
+     "leaves no tail", "{t}/d4.npz"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
 ]
 
