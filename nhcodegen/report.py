@@ -116,15 +116,21 @@ def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, tit
 
 
 def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int | None = None,
-           progress: bool = False, cross: str | Path | None = None) -> dict[str, Any]:
+           progress: bool = False, cross: str | Path | None = None, problem=None) -> dict[str, Any]:
+    """``problem`` (optional) must be the one the build was made for (it is read from the build)."""
     build_dir = Path(build_dir)
     out_dir = Path(out_dir) if out_dir else build_dir / "report"
+    if problem is not None:  # refuse before anything is written
+        from .bind import build_problem, read_manifest
+        from .problem import check_same_problem
+
+        check_same_problem(build_problem(build_dir, read_manifest(build_dir)), problem, f"build {build_dir}")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise NhError(f"-o {out_dir}: cannot create the report directory ({exc.strerror})") from None
     with CController(build_dir) as c:
-        problem, py = python_twin(build_dir, c.manifest)
+        problem, py = python_twin(build_dir, c.manifest, problem)
         steps = problem.steps if steps is None else steps
         ls = lockstep(problem, py, c, steps, progress)
         man = c.manifest

@@ -74,6 +74,7 @@ with open(sys.argv[2], "w") as f:
     f.write("/* the build's boxes and runtime options, from manifest.json */\n#include <math.h>\n")
     for k in ("x_lb", "x_ub", "u_lb", "u_ub"):
         f.write(f"#define FUZZ_{k.upper()} {c(p[k])}\n")
+    f.write(f"#define FUZZ_U_REF {c(p.get('u_ref', [0.0] * len(p['u_lb'])))}\n")
     f.write("#define FUZZ_OPTIONS { \\\n    " + ", \\\n    ".join(rows) + " }\n")
     if sys.argv[3]:
         f.write("#define FUZZ_DETERMINISTIC 1\n")
