@@ -77,7 +77,7 @@ def test_c_and_python_closed_loops_and_verify_without_problem(pipeline, quad):
     assert abs(c["cost"] - py["cost"]) <= 1e-4 * abs(py["cost"])
     proc = run_cli("verify", work / "nh", "--steps", 30, cwd=elsewhere)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "max |u0_C - u0_Py| [N]" in proc.stdout and "PASSED" in proc.stdout
+    assert "max |u0_C - u0_Py| / max(1, |u0|)" in proc.stdout and "[N]" not in proc.stdout and "PASSED" in proc.stdout
 
 
 def test_an_artefact_for_another_problem_is_refused(pipeline, quad):
@@ -130,7 +130,7 @@ def test_nothing_solved_fails_verify_and_prints_no_cost(drift_build, tmp_path):
     proc = run_cli("verify", drift_build / "short", cwd=tmp_path)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     assert "FAILED" in proc.stdout and "solved_fraction" in proc.stdout and "only 0 of 1 compared steps (20 requested)" in proc.stdout
-    assert "[V]" in proc.stdout and "[N]" not in proc.stdout
+    assert "[N]" not in proc.stdout  # no pendulum unit on another model (the u0 row is scaled, unitless)
     sim = run_cli("simulate", "--backend", "c", "--build", drift_build / "short", cwd=tmp_path)
     assert sim.returncode == 0 and "INFEASIBLE at step 0" in sim.stdout and "none (no step taken)" in sim.stdout, sim.stdout
     js = json.loads(run_cli("simulate", "--backend", "c", "--build", drift_build / "short", "--json", cwd=tmp_path).stdout)
