@@ -1,16 +1,21 @@
 """cffi binding (API mode) of a built controller, behind the common Controller interface.
 
-Each build gets its own extension module named after the build's input hash
-(``_nhmpc_<hash>``): a cffi module cannot be reloaded under one name in one process,
-and distinct names let several controllers live side by side.
+Each build gets its own extension module named after the content of what it wraps
+(``_nhmpc_<digest of libnhmpc.a and the headers>``): a cffi module cannot be reloaded under
+one name in one process, distinct names let several controllers live side by side, and a
+library that changed on disk can never be served by a module compiled from the old one. The
+compiled module is cached in ``BUILD/_cffi``, or in the user cache when the build directory is
+read-only.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import threading
@@ -21,6 +26,7 @@ import numpy as np
 
 from .controllers import SolveInfo
 from .errors import NhError
+from .files import content_digest, user_cache
 
 SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
 # Every cffi module links its own copy of libnhmpc.a, so each has its own C-side solve
@@ -29,14 +35,47 @@ SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
 _SOLVE_LOCK = threading.Lock()
 
 
+KKT_SOLVERS = ("nhcodegen", "mumps")
+_REQUIRED = {"input_hash": str, "settings": dict, "ocp": dict, "files": dict, "problem_digest": str}
+
+
 def read_manifest(build_dir: Path) -> dict[str, Any]:
-    path = build_dir / "manifest.json"
+    """The manifest of a build directory, checked for the fields every consumer relies on."""
+    path = Path(build_dir) / "manifest.json"
     if not path.is_file():
         raise NhError(f"--build {build_dir}: no manifest.json; make the directory with nhcodegen build")
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
+        man = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
         raise NhError(f"--build {build_dir}: manifest.json is corrupt; rebuild with nhcodegen build --force") from None
+    if not isinstance(man, dict):
+        raise NhError(f"--build {build_dir}: manifest.json is not an nhcodegen manifest; rebuild with nhcodegen build --force")
+    for field, kind in _REQUIRED.items():
+        if not isinstance(man.get(field), kind):
+            raise NhError(f"--build {build_dir}: manifest.json has no valid {field!r}; rebuild with nhcodegen build --force")
+    for field in ("controller", "horizon", "tail"):
+        if field not in man["ocp"]:
+            raise NhError(f"--build {build_dir}: manifest.json has no ocp.{field}; rebuild with nhcodegen build --force")
+    return man
+
+
+def check_build(build_dir: Path, man: dict[str, Any]) -> None:
+    """Every file the manifest lists is on disk with the content it records: a build directory
+    that was edited, truncated or mixed with another build's files is refused, not used."""
+    build_dir = Path(build_dir)
+    recorded = {**man["files"], **man.get("artifact_digests", {})}
+    for name, digest in sorted(recorded.items()):
+        if not isinstance(name, str) or "/" in name or name.startswith("."):
+            raise NhError(f"--build {build_dir}: manifest.json lists an invalid file name {name!r}; rebuild with nhcodegen build --force")
+        path = build_dir / name
+        if not path.is_file():
+            raise NhError(f"--build {build_dir}: {name} is missing; rebuild with nhcodegen build --force")
+        if hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+            raise NhError(f"--build {build_dir}: {name} differs from what the manifest records (edited or corrupted); "
+                          "rebuild with nhcodegen build --force")
+    kkt = man["ocp"].get("kkt_solver")
+    if kkt is not None and kkt not in KKT_SOLVERS:
+        raise NhError(f"--build {build_dir}: manifest.json names an unknown KKT solver {kkt!r}; rebuild with nhcodegen build --force")
 
 
 def build_problem(build_dir: Path, man: dict[str, Any]):
@@ -53,6 +92,28 @@ def build_problem(build_dir: Path, man: dict[str, Any]):
     return problem
 
 
+def ipopt_include_dirs() -> list[str]:
+    """IPOPT's include directories, from its pkg-config file (Debian: /usr/include/coin)."""
+    try:
+        out = subprocess.run(["pkg-config", "--cflags-only-I", "ipopt"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return ["/usr/include/coin"]
+    return [flag[2:] for flag in out.split() if flag.startswith("-I")] or ["/usr/include/coin"]
+
+
+def _module_cache(build_dir: Path) -> Path:
+    """BUILD/_cffi where it can be written, else the user cache (a read-only build directory)."""
+    for cache in (build_dir / "_cffi", user_cache("cffi")):
+        try:
+            cache.mkdir(parents=True, exist_ok=True)
+            if os.access(cache, os.W_OK):
+                return cache
+        except OSError:
+            continue
+    raise NhError(f"--build {build_dir}: no writable place for the compiled cffi module "
+                  f"({build_dir / '_cffi'} nor {user_cache('cffi')}); set XDG_CACHE_HOME to a writable directory")
+
+
 def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
@@ -64,34 +125,40 @@ def compile_module(build_dir: str | Path):
     for needed in ("libnhmpc.a", "nhmpc_cdef.h", "nhmpc.h"):
         if not (build_dir / needed).is_file():
             raise NhError(f"--build {build_dir}: {needed} is missing; rebuild with nhcodegen build --force")
-    name = f"_nhmpc_{man['input_hash'][:16]}"
+    wrapped = [build_dir / f for f in ("libnhmpc.a", "nhmpc_cdef.h", "nhmpc.h", "nhmpc_runtime.h")
+               if (build_dir / f).is_file()]
+    name = f"_nhmpc_{content_digest(wrapped)[:16]}"
     if name in sys.modules:
         return sys.modules[name]
-    cache = build_dir / "_cffi"
-    so = next(iter(cache.glob(f"{name}*.so")), None) if cache.is_dir() else None
+    cache = _module_cache(build_dir)
+    so = next(iter(cache.glob(f"{name}*.so")), None)
     if so is None:
         import cffi
 
         ffi = cffi.FFI()
         ffi.cdef((build_dir / "nhmpc_cdef.h").read_text())
-        ffi.set_source(name, '#include "nhmpc.h"', include_dirs=[str(build_dir), "/usr/include/coin"],
+        ffi.set_source(name, '#include "nhmpc.h"', include_dirs=[str(build_dir), *ipopt_include_dirs()],
                        extra_objects=[str(build_dir / "libnhmpc.a")], libraries=["ipopt", "stdc++", "m"])
         work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
         try:
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))
-            cache.mkdir(exist_ok=True)
             so = cache / built.name
             # atomic: another process may be globbing for the module right now
             partial = cache / f".{built.name}.{os.getpid()}.partial"
             shutil.copy2(built, partial)
             os.replace(partial, so)
         except Exception as exc:
-            raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}") from None
+            raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}; "
+                          "is libnhmpc.a intact? rebuild with nhcodegen build --force") from None
         finally:
             shutil.rmtree(work, ignore_errors=True)
     spec = importlib.util.spec_from_file_location(name, so)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as exc:
+        raise NhError(f"--build {build_dir}: the compiled controller does not load ({str(exc).splitlines()[0]}); "
+                      "rebuild with nhcodegen build --force") from None
     sys.modules[name] = module
     return module
 
@@ -104,11 +171,16 @@ class CController:
     def __init__(self, build_dir: str | Path):
         self.build_dir = Path(build_dir)
         self.manifest = read_manifest(self.build_dir)
+        check_build(self.build_dir, self.manifest)
         self.module = compile_module(self.build_dir)
         self.ffi, self.lib = self.module.ffi, self.module.lib
         ocp = self.manifest["ocp"]
         self.name, self.horizon, self.tail = ocp["controller"], ocp["horizon"], ocp["tail"]
         self.nx, self.nu = self.lib.NHMPC_NX, self.lib.NHMPC_NU
+        # the library's own dimensions against what the manifest claims it is
+        if (self.lib.NHMPC_M, self.lib.NHMPC_TAIL) != (self.horizon, self.tail):
+            raise NhError(f"--build {self.build_dir}: the library is a controller with horizon {self.lib.NHMPC_M} and tail "
+                          f"{self.lib.NHMPC_TAIL}, the manifest says {self.horizon} and {self.tail}; rebuild with nhcodegen build --force")
         handle = self.ffi.new("nhmpc_solver **")
         status = self.lib.nhmpc_init(handle)
         if status != 0:

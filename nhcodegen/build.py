@@ -7,6 +7,7 @@ keeps the previous good one). An unchanged input hash skips the work.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -135,6 +136,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         finally:
             shutil.rmtree(build_dir, ignore_errors=True)
         man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
+        man["artifact_digests"] = {a: hashlib.sha256((tmp / a).read_bytes()).hexdigest() for a in ARTIFACTS}
         man["target"] = targets.describe(settings.target)
         (tmp / PKG_CONFIG_FILE).write_text(pkg_config(settings, ocp.problem.name))
         (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .errors import NhError
-from .files import arrays_digest, ensure_writable_dir, savez_deterministic
+from .files import arrays_digest, ensure_writable_dir, savez_deterministic, user_cache
 from .parallel import map_with_progress
 from .problem import Problem, as_problem, load_problem, problem_label
 
@@ -118,7 +118,7 @@ def build_c_engine(spec: DataSpec, problem: Problem) -> Path:
 
     settings = BuildSettings("phi_gamma", spec.horizon, spec.tail, problem, None, gamma=spec.gamma)
     tag = hashlib.sha256(json.dumps([problem.digest(), spec.horizon, spec.tail, spec.gamma]).encode()).hexdigest()[:16]
-    out = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nhcodegen" / "datagen" / f"{problem.name}-{tag}"
+    out = user_cache("datagen", f"{problem.name}-{tag}")
     build(settings, out)
     compile_module(out)  # once here, not in every worker
     return out

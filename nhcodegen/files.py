@@ -23,6 +23,21 @@ from .errors import NhError
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
+def user_cache(*parts: str) -> Path:
+    """nhcodegen's directory in the user cache (``$XDG_CACHE_HOME``, by default ~/.cache)."""
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root, "nhcodegen", *parts)
+
+
+def content_digest(paths: list[Path]) -> str:
+    """SHA-256 over the names and bytes of files (in the given order)."""
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(Path(path).name.encode() + b"\0")
+        h.update(Path(path).read_bytes())
+    return h.hexdigest()
+
+
 def ensure_writable_dir(directory: Path, what: str) -> None:
     """Fail before any work starts when outputs could not be written to ``directory``."""
     directory = Path(directory)

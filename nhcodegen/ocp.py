@@ -170,7 +170,8 @@ class OCP:
 
     # ---- solver construction ------------------------------------------------
     def nlpsol(self, *, expand: bool = True, extra: dict[str, Any] | None = None) -> ca.Function:
-        ipopt = {"print_level": 0, "sb": "yes", **self.ipopt_options, **(extra or {})}
+        # option_file_name "": a stray ipopt.opt in the working directory must not change the solver
+        ipopt = {"print_level": 0, "sb": "yes", "option_file_name": "", **self.ipopt_options, **(extra or {})}
         opts = {"ipopt": ipopt, "print_time": False, "expand": expand, "error_on_fail": False}
         return ca.nlpsol(f"nhmpc_{self.spec.controller.replace('-', '_')}", "ipopt", self.nlp, opts)
 

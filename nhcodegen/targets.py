@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import NhError
+from .files import user_cache
 
 SETUP_HINT = "run scripts/setup-aarch64.sh"
 
@@ -50,8 +51,7 @@ def get(name: str) -> Target:
 
 
 def default_sysroot() -> Path:
-    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(cache) / "nhcodegen" / "sysroot-aarch64"
+    return user_cache("sysroot-aarch64")
 
 
 def sysroot() -> Path:

@@ -1,5 +1,6 @@
 """The cffi binding and the C API behind it; verify and its failure path."""
 
+import hashlib
 import json
 import math
 import shutil
@@ -133,21 +134,109 @@ def test_verify_passes_on_default_build(nh_build):
     assert abs(r["cost_c"] - r["cost_python"]) / r["cost_python"] < 1e-4
 
 
+def _sha256(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def test_verify_catches_a_perturbed_build(short_build, tmp_path):
-    """Change one weight in the generated objective, recompile: verify must fail (exit 3)."""
+    """Change one weight in the generated objective, recompile, and record the new files in the
+    manifest (a consistent build of wrong code, as a code-generator bug would make): verify must
+    fail on the numbers (exit 3)."""
     bad = tmp_path / "perturbed"
     shutil.copytree(short_build, bad, ignore=shutil.ignore_patterns("_cffi"))
     src = bad / "nhmpc_functions.c"
     text = src.read_text()
     assert "1.0000000000000001e-05" in text  # R = 1e-5 appears as a literal
     src.write_text(text.replace("1.0000000000000001e-05", "2.0000000000000001e-05"))
-    man = json.loads((bad / "manifest.json").read_text())
-    man["input_hash"] = "f" * 64  # a new cffi module name for the altered library
-    (bad / "manifest.json").write_text(json.dumps(man))
     cm = tmp_path / "cm"
     subprocess.run(["cmake", "-S", str(bad), "-B", str(cm)], check=True, capture_output=True)
     subprocess.run(["cmake", "--build", str(cm)], check=True, capture_output=True)
     shutil.copy2(cm / "libnhmpc.a", bad / "libnhmpc.a")
+    man = json.loads((bad / "manifest.json").read_text())
+    man["files"]["nhmpc_functions.c"] = _sha256(src)
+    man["artifact_digests"]["libnhmpc.a"] = _sha256(bad / "libnhmpc.a")
+    (bad / "manifest.json").write_text(json.dumps(man))
     proc = run_cli("verify", bad, "--steps", 40)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     assert "FAILED" in proc.stdout and "max_objective_rel_diff" in proc.stdout
+
+
+def _empty_library(d):
+    (d / "libnhmpc.a").write_bytes(b"")
+
+
+def _edit_manifest(change):
+    def edit(d):
+        man = json.loads((d / "manifest.json").read_text())
+        man = change(man)
+        (d / "manifest.json").write_text(json.dumps(man))
+    return edit
+
+
+def _drop(key):
+    def change(man):
+        del man[key]
+        return man
+    return change
+
+
+def _set_ocp(key, value):
+    def change(man):
+        man["ocp"][key] = value
+        return man
+    return change
+
+
+def _file_entry(name):
+    def change(man):
+        man["files"][name] = "0" * 64
+        return man
+    return change
+
+
+@pytest.mark.parametrize("mutate, fragment", [
+    (_empty_library, "libnhmpc.a differs from what the manifest records"),
+    (lambda d: (d / "nhmpc.h").unlink(), "nhmpc.h is missing"),
+    (lambda d: (d / "nhmpc.c").write_text("/* edited */"), "nhmpc.c differs"),
+    (_edit_manifest(lambda man: [man]), "is not an nhcodegen manifest"),
+    (_edit_manifest(_drop("input_hash")), "no valid 'input_hash'"),
+    (_edit_manifest(_file_entry("../nhmpc.c")), "invalid file name"),
+    (_edit_manifest(_set_ocp("kkt_solver", "ma57")), "unknown KKT solver 'ma57'"),
+    (_edit_manifest(_set_ocp("horizon", 30)), "the manifest says 30 and 0"),
+], ids=["empty library", "missing header", "edited source", "manifest is a list", "no input hash",
+        "path in a file name", "bogus kkt solver", "horizon of another controller"])
+def test_a_build_that_is_not_what_its_manifest_says_is_refused(short_build, tmp_path, mutate, fragment):
+    """verify (and everything that loads a C controller) checks the build against its manifest first:
+    one line, exit 1, and a cached cffi module of the intact build cannot stand in for it."""
+    assert run_cli("verify", short_build, "--steps", 2).returncode == 0  # the intact build's module is cached
+    bad = tmp_path / "bad"
+    shutil.copytree(short_build, bad)  # with its _cffi cache
+    mutate(bad)
+    proc = run_cli("verify", bad, "--steps", 2)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and fragment in lines[0], proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_unwritable_module_cache_falls_back_to_the_user_cache(short_build, tmp_path, monkeypatch):
+    """The cffi module goes to the user cache when BUILD/_cffi cannot be made (a read-only build
+    directory; here, as the suite may run as root, a file in the way)."""
+    ro = tmp_path / "ro"
+    shutil.copytree(short_build, ro, ignore=shutil.ignore_patterns("_cffi"))
+    (ro / "_cffi").write_text("in the way")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    proc = run_cli("simulate", "--backend", "c", "--build", ro, "--steps", 3, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert (ro / "_cffi").read_text() == "in the way"
+    assert list((tmp_path / "cache" / "nhcodegen" / "cffi").glob("_nhmpc_*.so"))
+
+
+def test_stray_ipopt_opt_in_the_working_directory_is_ignored(short_build, tmp_path):
+    """Neither backend reads ipopt.opt from where it runs: no option nhcodegen did not set applies."""
+    (tmp_path / "ipopt.opt").write_text("output_file leaked.txt\nprint_level 5\nmax_iter 1\n")
+    for args in (("--backend", "c", "--build", short_build), ("--controller", "short", "--horizon", 8)):
+        proc = run_cli("simulate", *args, "--steps", 3, "--json", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        s = json.loads(proc.stdout)  # nothing but the JSON on stdout
+        assert s["steps_taken"] == 3 and s["feasible"] and s["iterations"]["max"] > 1, s
+        assert proc.stderr.strip() == "" and not (tmp_path / "leaked.txt").exists()
