@@ -3,6 +3,7 @@
 #include "nhmpc_runtime.h"
 
 #include <math.h>
+#include <string.h>
 #include <time.h>
 
 int nhmpc_status_from_ipopt(int ipopt_status)
@@ -77,4 +78,106 @@ int nhmpc_all_finite(const double *v, int n)
         if (!isfinite(v[i])) return 0;
     }
     return 1;
+}
+
+/* work layout: for each hidden layer l (1..L-1) its activations h_l (dims[l]) and
+ * pre-activation tangents Z_l (dims[l] x n_in, column-major); then two buffers of the
+ * widest layer. Weights are column-major, so every product is an axpy over contiguous
+ * memory (vectorised, and each sum keeps its order). */
+static int nhmpc_mlp_widest(const nhmpc_mlp *m)
+{
+    int l, w = 0;
+    for (l = 0; l <= m->n_layers; ++l) w = m->dims[l] > w ? m->dims[l] : w;
+    return w;
+}
+
+/* h_l of hidden layer l; Z_l follows it */
+static double *nhmpc_mlp_layer(const nhmpc_mlp *m, double *work, int l)
+{
+    int k;
+    for (k = 1; k < l; ++k) work += m->dims[k] * (1 + m->dims[0]);
+    return work;
+}
+
+int nhmpc_mlp_work_size(const nhmpc_mlp *m)
+{
+    int l, n = 2 * nhmpc_mlp_widest(m);
+    for (l = 1; l < m->n_layers; ++l) n += m->dims[l] * (1 + m->dims[0]);
+    return n;
+}
+
+static void nhmpc_axpy(int n, double a, const double *restrict x, double *restrict y)
+{
+    int i;
+    for (i = 0; i < n; ++i) y[i] += a * x[i];
+}
+
+static double nhmpc_dot(int n, const double *restrict x, const double *restrict y)
+{
+    int i;
+    double s = 0.0;
+    for (i = 0; i < n; ++i) s += x[i] * y[i];
+    return s;
+}
+
+void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, double *work)
+{
+    const int n_in = m->dims[0], L = m->n_layers;
+    double *u = nhmpc_mlp_layer(m, work, L); /* standardised input, then the output layer's z */
+    double *z_out = u + nhmpc_mlp_widest(m);
+    const double *h_prev = u, *Z_prev = NULL;
+    double *next = work;
+    int l, i, k, j;
+    for (k = 0; k < n_in; ++k) u[k] = (x[k] - m->in_mean[k]) / m->in_std[k];
+    for (l = 1; l <= L; ++l) {
+        const int n = m->dims[l], n_prev = m->dims[l - 1];
+        const double *W = m->W[l - 1];
+        double *z = l < L ? next : z_out, *Z = l < L ? next + n : J;
+        memcpy(z, m->b[l - 1], sizeof(double) * (size_t)n);
+        for (k = 0; k < n_prev; ++k) nhmpc_axpy(n, h_prev[k], W + k * n, z);
+        for (j = 0; j < n_in; ++j) {
+            double *Zj = Z + j * n;
+            for (i = 0; i < n; ++i) Zj[i] = 0.0;
+            if (l == 1) {
+                nhmpc_axpy(n, 1.0 / m->in_std[j], W + j * n, Zj);
+            } else {
+                for (k = 0; k < n_prev; ++k)
+                    nhmpc_axpy(n, (1.0 - h_prev[k] * h_prev[k]) * Z_prev[k + j * n_prev], W + k * n, Zj);
+            }
+        }
+        if (l < L) {
+            for (i = 0; i < n; ++i) z[i] = tanh(z[i]); /* h_l over z_l */
+            h_prev = z;
+            Z_prev = Z;
+            next = Z + n * n_in;
+        }
+    }
+    for (i = 0; i < m->dims[L]; ++i) {
+        y[i] = m->out_mean[i] + m->out_std[i] * z_out[i];
+        for (j = 0; j < n_in; ++j) J[i + j * m->dims[L]] *= m->out_std[i];
+    }
+}
+
+void nhmpc_mlp_curvature(const nhmpc_mlp *m, const double *c, double *H, double *work)
+{
+    const int n_in = m->dims[0], L = m->n_layers, widest = nhmpc_mlp_widest(m);
+    double *adj = nhmpc_mlp_layer(m, work, L), *scaled = adj + widest;
+    int l, i, k, j;
+    for (j = 0; j < n_in * n_in; ++j) H[j] = 0.0;
+    /* adjoint of h_{L-1}: W_L^T (out_std .* c) */
+    for (i = 0; i < m->dims[L]; ++i) scaled[i] = m->out_std[i] * c[i];
+    for (k = 0; k < m->dims[L - 1]; ++k) adj[k] = nhmpc_dot(m->dims[L], m->W[L - 1] + k * m->dims[L], scaled);
+    for (l = L - 1; l >= 1; --l) {
+        const int n = m->dims[l];
+        const double *h = nhmpc_mlp_layer(m, work, l), *Z = h + n;
+        for (i = 0; i < n; ++i) {
+            const double d = 1.0 - h[i] * h[i];
+            const double s = -2.0 * adj[i] * h[i] * d; /* adj * tanh''(z) */
+            for (j = 0; j < n_in; ++j)
+                for (k = 0; k < n_in; ++k) H[k + j * n_in] += s * Z[i + j * n] * Z[i + k * n];
+            scaled[i] = adj[i] * d; /* adjoint of z_l */
+        }
+        if (l > 1)
+            for (k = 0; k < m->dims[l - 1]; ++k) adj[k] = nhmpc_dot(n, m->W[l - 1] + k * n, scaled);
+    }
 }

@@ -38,4 +38,27 @@ double nhmpc_clip(double v, double lo, double hi);
 /* 1 if every value is finite. */
 int nhmpc_all_finite(const double *v, int n);
 
+/* A tanh MLP with standardised input and output (nhcodegen/network.py):
+ * y = out_mean + out_std * (W_L tanh(... tanh(W_1 (x - in_mean) / in_std + b_1) ...) + b_L).
+ * W[l] is column-major dims[l + 1] x dims[l]; dims[0] = n_in, dims[n_layers] = n_out. */
+typedef struct {
+    int n_layers;
+    const int *dims;
+    const double *const *W;
+    const double *const *b;
+    const double *in_mean, *in_std, *out_mean, *out_std;
+} nhmpc_mlp;
+
+/* Work doubles nhmpc_mlp_eval and nhmpc_mlp_curvature need (nhmpc_mlp_work_size(m) <= n). */
+int nhmpc_mlp_work_size(const nhmpc_mlp *m);
+
+/* y = net(x) and its Jacobian J (n_out x n_in, column-major), by forward propagation of the
+ * n_in input directions together; keeps the activations and their tangents in work. */
+void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, double *work);
+
+/* H = sum_i c_i d2 y_i / dx2 (n_in x n_in, symmetric) at the point of the last
+ * nhmpc_mlp_eval with this work: one reverse sweep of c, and for each hidden layer
+ * sum_k adj_k tanh''(z_k) dz_k/dx dz_k/dx^T (the linear maps add no curvature). */
+void nhmpc_mlp_curvature(const nhmpc_mlp *m, const double *c, double *H, double *work);
+
 #endif

@@ -6,7 +6,9 @@ needs), :func:`render` (templates with numbers from emitters), :func:`write_mani
 :mod:`nhcodegen.build` runs them in order and then CMake.
 
 The NLP functions are taken from the very ``casadi.nlpsol`` object the pure-Python
-backend solves with (``get_function``), so both backends evaluate the same functions.
+backend solves with (``get_function``), so both backends evaluate the same functions;
+with a network, from ``OCP.split_functions`` (the same NLP, the network's value and
+derivatives as inputs computed by the runtime's MLP kernel; equal to rounding).
 """
 
 from __future__ import annotations
@@ -119,8 +121,12 @@ def _named(fn: ca.Function, name: str) -> ca.Function:
 
 
 def generated_functions(ocp: OCP) -> dict[str, ca.Function]:
-    solver = ocp.nlpsol(expand=False)
-    fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+    split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
+    if split is None:
+        solver = ocp.nlpsol(expand=False)
+        fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+    else:
+        fns = {f"nhmpc_{n}": _named(split[n], f"nhmpc_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
     step = ocp.problem.step_function()
     fns["nhmpc_step"] = _named(step, "nhmpc_step")
     if ocp.tail_function is not None:
@@ -214,6 +220,22 @@ def ipopt_option_rows(options: dict[str, Any]) -> list[tuple[str, str, str]]:
     return rows
 
 
+def network_context(ocp: OCP) -> dict[str, Any]:
+    """The network's numbers for the runtime's MLP kernel (nhmpc_mlp), when the NLP has one."""
+    if ocp.split_functions() is None:
+        return {"network": None}
+    net = ocp.network
+    dims = [net.n_in] + [W.shape[0] for W in net.weights]
+    work = 2 * max(dims) + sum(d * (1 + net.n_in) for d in dims[1:-1])  # = nhmpc_mlp_work_size
+    return {"network": {
+        "n_layers": len(net.weights), "dims": c_int_array(dims), "n_out": net.n_out, "work": work,
+        "weights": [c_array(W.T) for W in net.weights],  # column-major: the kernel works by columns
+        "biases": [c_array(b) for b in net.biases],
+        "in_mean": c_array(net.in_mean), "in_std": c_array(net.in_std),
+        "out_mean": c_array(net.out_mean), "out_std": c_array(net.out_std),
+        "x_M": ocp.x_index[ocp.M][0]}}
+
+
 def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[str, Any]:
     p = ocp.problem
     kkt_order = ocp.kkt_elimination_order()
@@ -234,6 +256,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
+        **network_context(ocp),
     }
 
 

@@ -119,6 +119,11 @@ class OCP:
         lbg, ubg = [np.zeros(nx * (M + 1))], [np.zeros(nx * (M + 1))]
 
         self.tail_function: ca.Function | None = None
+        # the network's terms through its output y = net(x_M): the objective adds cost(y),
+        # g adds y itself if the tail is bounded (split_functions)
+        self._stage_nlp = (f, ca.vertcat(*g))
+        self._net_cost: ca.Function | None = None
+        self._net_rows = False
         ctrl = spec.controller
         if ctrl in ("baseline", "short", "phi_gamma"):
             f += ca.bilin(P, xs[M], xs[M])
@@ -131,9 +136,16 @@ class OCP:
             tail = net(xs[M])
             self.tail_function = ca.Function("tail_states", [w], [tail])
             f += ca.bilin(Q, xs[M], xs[M])
+            self._stage_nlp = (f, ca.vertcat(*g))
+            y = ca.MX.sym("y", nx * spec.tail)
+            tail_cost = 0
             for j in range(spec.tail):
                 xt = tail[j * nx:(j + 1) * nx]
                 f += ca.bilin(P if j == spec.tail - 1 else Q, xt, xt)
+                yt = y[j * nx:(j + 1) * nx]
+                tail_cost += ca.bilin(P if j == spec.tail - 1 else Q, yt, yt)
+            self._net_cost = ca.Function("net_cost", [y], [tail_cost])
+            self._net_rows = ctrl == "nh"
             if ctrl == "nh":
                 g.append(tail)
                 lbg.append(np.tile(problem.x_lb, spec.tail))
@@ -141,7 +153,11 @@ class OCP:
         elif ctrl == "cost":
             net = self.network.casadi_function("tail_cost_net")
             c = net(xs[M])
-            f += ca.bilin(Q, xs[M], xs[M]) + c[0] + c[1]
+            f += ca.bilin(Q, xs[M], xs[M])
+            self._stage_nlp = (f, ca.vertcat(*g))
+            f += c[0] + c[1]
+            y = ca.MX.sym("y", 2)
+            self._net_cost = ca.Function("net_cost", [y], [y[0] + y[1]])
 
         self.w, self.p, self.f, self.g = w, p, f, ca.vertcat(*g)
         self.lbw, self.ubw = lbw, ubw
@@ -166,6 +182,54 @@ class OCP:
         ipopt = {"print_level": 0, "sb": "yes", **self.ipopt_options, **(extra or {})}
         opts = {"ipopt": ipopt, "print_time": False, "expand": expand, "error_on_fail": False}
         return ca.nlpsol(f"nhmpc_{self.spec.controller.replace('-', '_')}", "ipopt", self.nlp, opts)
+
+    def split_functions(self) -> dict[str, ca.Function] | None:
+        """The NLP functions with the network's value y, Jacobian J = dy/dx_M and curvature
+        Hc = sum_i c_i d2y_i/dx_M2 as inputs (computed once per point by the C runtime's MLP
+        kernel), or None without a network. Same names, outputs and sparsity as nlpsol's
+        nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l; ``tail_adjoint`` gives the c of Hc:
+        lam_f * dcost/dy plus the multipliers of the tail rows.
+
+        CasADi's AD of the whole NLP pushes every colour of the Jacobian and Hessian through
+        the network's matrix products; this way the network is differentiated in its nx
+        inputs only, and once per point for all five callbacks. Same values up to rounding.
+        """
+        if self._net_cost is None:
+            return None
+        w, p, nx, n_w = self.w, self.p, self.nx, self.n_w
+        i_xM = [int(i) for i in self.x_index[self.M]]
+        f_stage, g_stage = self._stage_nlp
+        n_stage, n_y = g_stage.shape[0], self._net_cost.sparsity_in(0).nnz()
+        y, J, Hc = ca.MX.sym("y", n_y), ca.MX.sym("J", n_y, nx), ca.MX.sym("Hc", nx, nx)
+        sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
+        cost = self._net_cost(y)
+        dcost = ca.gradient(cost, y)
+        d2cost = ca.hessian(cost, y)[0]
+
+        def at_xM(block: ca.MX, rows: int) -> ca.MX:  # block in the x_M columns of a rows x n_w matrix
+            out = ca.MX(rows, n_w)
+            out[:, i_xM] = block
+            return out
+
+        grad_f = ca.gradient(f_stage, w) + at_xM(ca.mtimes(J.T, dcost).T, 1).T
+        g, jac_g = g_stage, ca.jacobian(g_stage, w)
+        c = sigma * dcost
+        if self._net_rows:
+            g, jac_g = ca.vertcat(g_stage, y), ca.vertcat(jac_g, at_xM(J, n_y))
+            c += lam_g[n_stage:]
+        h_net = at_xM(ca.mtimes([J.T, sigma * d2cost, J]) + Hc, nx)
+        h_net = ca.vertcat(ca.MX(int(i_xM[0]), n_w), h_net, ca.MX(n_w - int(i_xM[-1]) - 1, n_w))
+        hess = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_g[:n_stage], g_stage), w)[0] + h_net)
+        xy = ["x", "p", "y"]
+        return {
+            "nlp_f": ca.Function("nlp_f", [w, p, y], [f_stage + cost], xy, ["f"]),
+            "nlp_g": ca.Function("nlp_g", [w, p, y], [g], xy, ["g"]),
+            "nlp_grad_f": ca.Function("nlp_grad_f", [w, p, y, J], [f_stage + cost, grad_f], [*xy, "J"], ["f", "grad_f_x"]),
+            "nlp_jac_g": ca.Function("nlp_jac_g", [w, p, y, J], [g, jac_g], [*xy, "J"], ["g", "jac_g_x"]),
+            "nlp_hess_l": ca.Function("nlp_hess_l", [w, p, sigma, lam_g, y, J, Hc], [hess],
+                                      ["x", "p", "lam_f", "lam_g", "y", "J", "Hc"], ["triu_hess_gamma_x_x"]),
+            "tail_adjoint": ca.Function("tail_adjoint", [y, sigma, lam_g], [c], ["y", "lam_f", "lam_g"], ["c"]),
+        }
 
     # ---- structure ---------------------------------------------------------------
     def kkt_elimination_order(self) -> np.ndarray:
