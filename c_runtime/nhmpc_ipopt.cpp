@@ -50,11 +50,22 @@ public:
     std::clock_t cpu_start = 0;
     std::chrono::steady_clock::time_point wall_start;
     bool timed_out = false;
+    double callback_seconds = 0.0;  // wall time inside the NLP callbacks this solve
+
+    // one NLP callback, timed (a steady_clock read is ~20 ns, a callback microseconds)
+    template <class F>
+    bool timed(F call) {
+        const auto t0 = std::chrono::steady_clock::now();
+        const bool ok = call() != 0;
+        callback_seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+        return ok;
+    }
 
     void start_clock() {
         cpu_start = std::clock();
         wall_start = std::chrono::steady_clock::now();
         timed_out = false;
+        callback_seconds = 0.0;
     }
 
     bool out_of_time() const {
@@ -92,11 +103,11 @@ public:
         return true;
     }
 
-    bool eval_f(Index, const Number *xv, bool, Number &obj) override { return nlp_.eval_f(user_, xv, &obj) != 0; }
+    bool eval_f(Index, const Number *xv, bool, Number &obj) override { return timed([&] { return nlp_.eval_f(user_, xv, &obj); }); }
 
-    bool eval_grad_f(Index, const Number *xv, bool, Number *grad) override { return nlp_.eval_grad_f(user_, xv, grad) != 0; }
+    bool eval_grad_f(Index, const Number *xv, bool, Number *grad) override { return timed([&] { return nlp_.eval_grad_f(user_, xv, grad); }); }
 
-    bool eval_g(Index, const Number *xv, bool, Index, Number *g) override { return nlp_.eval_g(user_, xv, g) != 0; }
+    bool eval_g(Index, const Number *xv, bool, Index, Number *g) override { return timed([&] { return nlp_.eval_g(user_, xv, g); }); }
 
     bool eval_jac_g(Index, const Number *xv, bool, Index, Index nele, Index *iRow, Index *jCol, Number *values) override {
         if (values == nullptr) {
@@ -106,7 +117,7 @@ public:
             }
             return true;
         }
-        return nlp_.eval_jac_g(user_, xv, values) != 0;
+        return timed([&] { return nlp_.eval_jac_g(user_, xv, values); });
     }
 
     bool eval_h(Index, const Number *xv, bool, Number obj_factor, Index, const Number *lambda, bool, Index nele,
@@ -118,7 +129,7 @@ public:
             }
             return true;
         }
-        return nlp_.eval_h(user_, xv, obj_factor, lambda, values) != 0;
+        return timed([&] { return nlp_.eval_h(user_, xv, obj_factor, lambda, values); });
     }
 
     bool intermediate_callback(Ipopt::AlgorithmMode, Index iter, Number, Number, Number, Number, Number, Number, Number,
@@ -328,5 +339,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     if (t.timed_out) return Ipopt::Maximum_CpuTime_Exceeded;
     return static_cast<int>(status);
 }
+
+double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0.0 : s->tnlp->callback_seconds; }
 
 }  // extern "C"

@@ -65,6 +65,10 @@ int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *solver, int wall_clock, double secon
 int nhmpc_ipopt_solve(nhmpc_ipopt *solver, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
                       double *objective, int *iterations);
 
+/* Wall-clock seconds the last solve spent inside the NLP callbacks (the generated functions);
+ * the rest of its time is IPOPT's own (the "IPOPT floor": the solve with free functions). */
+double nhmpc_ipopt_callback_time(const nhmpc_ipopt *solver);
+
 #ifdef __cplusplus
 }
 #endif

@@ -43,6 +43,7 @@ def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, d
     names = list(controllers)
     state = {n: problem.x_init.copy() for n in names}
     times = {n: [] for n in names}
+    fn_times = {n: [] for n in names}  # ms inside the generated functions (C controllers)
     iters = {n: [] for n in names}
     cost = {n: 0.0 for n in names}
     alive = {n: True for n in names}
@@ -56,14 +57,27 @@ def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, d
             x = state[n]
             u, info = controllers[n](x)
             times[n].append(info.solve_time * 1e3)
+            if hasattr(controllers[n], "callback_time"):
+                fn_times[n].append(controllers[n].callback_time() * 1e3)
             iters[n].append(info.iterations)
             if not info.success:
                 alive[n] = False
                 continue
             cost[n] += problem.stage_cost(x, u)
             state[n] = np.asarray(plant(x, u)).reshape(-1)
-    return {n: {"ms": np.array(times[n]), "iterations": int(np.sum(iters[n])), "cost": cost[n], "feasible": alive[n],
-                "steps": len(times[n])} for n in names}
+    return {n: {"ms": np.array(times[n]), "fn_ms": np.array(fn_times[n]), "iterations": int(np.sum(iters[n])),
+                "iters": np.array(iters[n]), "cost": cost[n], "feasible": alive[n], "steps": len(times[n])} for n in names}
+
+
+def ipopt_floor(run: dict[str, Any]) -> dict[str, Any]:
+    """What a C solve costs with the generated functions at zero cost: per step, the solve
+    time minus the time inside the NLP callbacks (same adapter, same iterations, same run).
+    Also the per-iteration split, so the share the generated code can still win is visible."""
+    ms, fn = run["ms"], run["fn_ms"]
+    it = np.maximum(run["iters"], 1)
+    return {"floor_ms": _stats(ms - fn), "functions_ms": _stats(fn), "function_share": float(np.sum(fn) / np.sum(ms)),
+            "floor_per_iteration_ms": float(np.median((ms - fn)[1:] / it[1:])) if ms.size > 1 else float("nan"),
+            "functions_per_iteration_ms": float(np.median(fn[1:] / it[1:])) if ms.size > 1 else float("nan")}
 
 
 def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
@@ -72,20 +86,26 @@ def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
 
 
 def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True,
-          datagen_samples: int = 1000, train_epochs: int = 50) -> dict[str, Any]:
+          datagen_samples: int = 1000, train_epochs: int = 50, problem_ref: str = "pendulum",
+          model: str | None = None) -> dict[str, Any]:
+    """The figures for any problem: NH (M, N - M) with its shipped or given network against the
+    baseline N, both the problem's own horizons."""
     out_dir = Path(out_dir)
-    problem = load_problem("pendulum")
+    problem = load_problem(problem_ref)
+    N, M = problem.horizon, problem.short_horizon
     say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)
-    result: dict[str, Any] = {"machine": machine.describe(), "steps": steps}
+    result: dict[str, Any] = {"machine": machine.describe(), "steps": steps, "problem": problem.name,
+                              "horizons": {"N": N, "M": M}, "model": model}
 
-    say("build from scratch: nh (8, 22)")
+    nh_settings = BuildSettings("nh", M, N - M, problem_ref, model)
+    say(f"build from scratch: nh ({M}, {N - M})")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        build(BuildSettings("nh", 8, 22, "pendulum", None), Path(tmp) / "nh", force=True)
+        build(nh_settings, Path(tmp) / "nh", force=True)
         result["build_from_scratch_s"] = time.perf_counter() - t0
-    nh_dir, base_dir = out_dir / "nh_8_22", out_dir / "baseline_30"
-    build(BuildSettings("nh", 8, 22, "pendulum", None), nh_dir)
-    build(BuildSettings("baseline", 30, 0, "pendulum", None), base_dir)
+    nh_dir, base_dir = out_dir / f"{problem.name}_nh_{M}_{N - M}", out_dir / f"{problem.name}_baseline_{N}"
+    build(nh_settings, nh_dir)
+    build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
 
     say(f"closed loops, interleaved in pairs ({steps} steps)")
     # name -> (build, options on top of the controller's runtime defaults). "primal": the
@@ -115,10 +135,14 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
             for k, v in options.items():
                 if controllers[name].set_option(k, v) != 0:
                     raise RuntimeError(f"option {k} rejected")
-        controllers["python_baseline"] = PythonMPC(OCP(problem, OCPSpec("baseline", 30)))
-        controllers["python_baseline_tol6"] = PythonMPC(OCP(problem, OCPSpec("baseline", 30), ipopt_options={"tol": 1e-6}))
+        controllers["python_baseline"] = PythonMPC(OCP(problem, OCPSpec("baseline", N)))
+        controllers["python_baseline_tol6"] = PythonMPC(OCP(problem, OCPSpec("baseline", N), ipopt_options={"tol": 1e-6}))
+        result["ipopt_floor"] = {}
         for slow, fast in pairs:
             runs = interleaved(problem, {slow: controllers[slow], fast: controllers[fast]}, steps)
+            for n in ("c_nh", "c_baseline"):
+                if n in runs and n not in result["ipopt_floor"]:
+                    result["ipopt_floor"][n] = ipopt_floor(runs[n])
             for n, r in runs.items():
                 result["closed_loops"].setdefault(n, {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"],
                                                       "cost": r["cost"], "feasible": r["feasible"], "steps": r["steps"],
@@ -136,7 +160,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     n_gen = PAPER_SAMPLES if full else datagen_samples
     with tempfile.TemporaryDirectory() as tmp:
         val = n_gen // 6
-        spec = DataSpec("pendulum", 8, 22, 0.25, n_gen - val, val, 0)
+        spec = DataSpec(problem_ref, M, N - M, 0.25, n_gen - val, val, 0)
         result["datagen"] = {}
         for engine in ("c", "python"):  # the C engine's Phi_gamma build is timed separately
             build_s = 0.0
@@ -173,16 +197,27 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
 
 def format_table(r: dict[str, Any]) -> str:
     m = r["machine"]
-    lines = [f"machine: {m['cpu']}, {m['cores']} cores; IPOPT {m['ipopt']}; BLAS {m['blas']}", "",
+    h = r["horizons"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores; IPOPT {m['ipopt']}; BLAS {m['blas']}",
+             f"problem {r['problem']}: nh ({h['M']}, {h['N'] - h['M']}) against baseline N = {h['N']}", "",
              f"{'closed loop (' + str(r['steps']) + ' steps, ms)':<24}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}{'max>0':>9}"
              f"{'iters':>7}{'J':>11}  feasible"]
     for name, c in r["closed_loops"].items():
         s = c["solve_ms"]
         lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{s['max_after_first']:>9.3f}"
                      f"{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
-    lines.append("(max>0: the largest solve after the cold first one)")
+    for name, f in r.get("ipopt_floor", {}).items():
+        s = f["floor_ms"]
+        lines.append(f"{'IPOPT floor of ' + name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}"
+                     f"{s['max_after_first']:>9.3f}   functions {100 * f['function_share']:.0f} % of the time; per iteration "
+                     f"IPOPT {f['floor_per_iteration_ms']:.3f} + functions {f['functions_per_iteration_ms']:.3f} ms")
+    lines.append("(max>0: the largest solve after the cold first one; IPOPT floor: the solve time minus the time in the "
+                 "generated functions, i.e. the solve with free functions)")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
+    verdict = nh_verdict(r)
+    if verdict:
+        lines.append(verdict)
     t = r["training"]
     lines.append("")
     for engine, d in r["datagen"].items():
@@ -192,8 +227,22 @@ def format_table(r: dict[str, Any]) -> str:
     lines += [
               f"training     {t['epochs']} epochs x 25 000 samples in {t['seconds']:.1f} s; 2 500 epochs: "
               f"{t['paper_size_seconds']:.0f} s{' (projected)' if t['projected'] else ''}",
-              f"build        nh (8, 22) from scratch in {r['build_from_scratch_s']:.1f} s"]
+              f"build        nh ({h['M']}, {h['N'] - h['M']}) from scratch in {r['build_from_scratch_s']:.1f} s"]
     return "\n".join(lines)
+
+
+def nh_verdict(r: dict[str, Any]) -> str:
+    """One line when the NH controller is slower than the baseline of its problem, with why."""
+    ratio = r["ratios"].get("c_baseline_over_c_nh", float("nan"))
+    floor = r.get("ipopt_floor", {})
+    if not (ratio < 1.0) or set(floor) != {"c_nh", "c_baseline"}:
+        return ""
+    loops = r["closed_loops"]
+    nh, base = floor["c_nh"], floor["c_baseline"]
+    return (f"NH is slower than the baseline here ({ratio:.2f}x): IPOPT iterations {loops['c_nh']['iterations']} vs "
+            f"{loops['c_baseline']['iterations']}; per iteration IPOPT {nh['floor_per_iteration_ms']:.3f} vs "
+            f"{base['floor_per_iteration_ms']:.3f} ms, functions {nh['functions_per_iteration_ms']:.3f} vs "
+            f"{base['functions_per_iteration_ms']:.3f} ms")
 
 
 def write(result: dict[str, Any], path: Path) -> None:

@@ -145,6 +145,13 @@ class CController:
         return u, SolveInfo(success=status in SUCCESS, status=self.status_name(status), iterations=int(info.iterations),
                             solve_time=float(info.solve_time), objective=float(info.objective))
 
+    def callback_time(self) -> float:
+        """Seconds the last solve spent in the generated NLP functions (the rest is IPOPT's)."""
+        if not hasattr(self.lib, "nhmpc_get_callback_time"):  # a build from before this accessor
+            return float("nan")
+        seconds = self.ffi.new("double *")
+        return float(seconds[0]) if self.lib.nhmpc_get_callback_time(self.handle, seconds) == 0 else float("nan")
+
     def last_status(self) -> tuple[int, int]:
         return int(self._info.status), int(self._info.ipopt_status)
 

@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--datagen-samples", type=int, default=1000, help="samples of the datagen measurement (without --full)")
     p.add_argument("--train-epochs", type=int, default=50, help="epochs of the training measurement (without --full)")
     p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
+    p.add_argument("--problem", default="pendulum", help="built-in name or model file: nh (M, N - M) against baseline N, the problem's horizons")
+    p.add_argument("--model", default=None, help="state network of the nh controller (default: the shipped one)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility and bound satisfaction", formatter_class=fmt)
@@ -307,7 +309,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1 or (name == "datagen_samples" and args.datagen_samples < 6):
             raise NhError(f"--{name.replace('_', '-')} {getattr(args, name)}: too small")
     r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
-              train_epochs=args.train_epochs)
+              train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

@@ -6,6 +6,7 @@ import re
 import subprocess
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -92,17 +93,62 @@ def test_every_generated_function_matches_casadi(nh_ocp, nh_sources, tmp_path):
     lib = ctypes.CDLL(str(so))
     fns = codegen.generated_functions(nh_ocp)
     assert set(fns) == {"nhmpc_nlp_f", "nhmpc_nlp_g", "nhmpc_nlp_grad_f", "nhmpc_nlp_jac_g", "nhmpc_nlp_hess_l",
-                        "nhmpc_step", "nhmpc_tail_states"}
+                        "nhmpc_step", "nhmpc_tail_states", "nhmpc_tail_adjoint"}
     rng = np.random.default_rng(42)
     for name, fn in fns.items():
         for _ in range(5):
             inputs = [rng.uniform(-2, 2, fn.sparsity_in(i).nnz()) for i in range(fn.n_in())]
             got = _call(lib, name, fn, inputs)
-            ref = fn.call([np.asarray(v) for v in inputs])
+            ref = fn.call([ca.DM(fn.sparsity_in(i), v) for i, v in enumerate(inputs)])
             for g, r in zip(got, ref):
                 r = np.asarray(r.nonzeros() if hasattr(r, "nonzeros") else r).ravel()
                 scale = np.maximum(np.abs(r), 1.0)
                 assert np.max(np.abs(g - r) / scale) < 1e-12, name
+
+
+class _CMLP(ctypes.Structure):
+    _fields_ = [("n_layers", ctypes.c_int), ("dims", ctypes.POINTER(ctypes.c_int)),
+                ("W", ctypes.POINTER(ctypes.POINTER(ctypes.c_double))), ("b", ctypes.POINTER(ctypes.POINTER(ctypes.c_double))),
+                ("in_mean", ctypes.POINTER(ctypes.c_double)), ("in_std", ctypes.POINTER(ctypes.c_double)),
+                ("out_mean", ctypes.POINTER(ctypes.c_double)), ("out_std", ctypes.POINTER(ctypes.c_double))]
+
+
+@pytest.mark.parametrize("n_in, hidden, n_out", [(4, (32, 32, 32), 88), (3, (7,), 5), (2, (), 3)])
+def test_mlp_kernel_matches_casadi(tmp_path, n_in, hidden, n_out):
+    """The runtime's MLP kernel (value, Jacobian, curvature sum c_i d2y_i/dx2) against CasADi's AD."""
+    seed = 7
+    print("seed", seed)
+    rng = np.random.default_rng(seed)
+    dims = [n_in, *hidden, n_out]
+    net = MLP([rng.normal(size=(dims[i + 1], dims[i])) / np.sqrt(dims[i]) for i in range(len(dims) - 1)],
+              [rng.normal(size=d) * 0.3 for d in dims[1:]], rng.normal(size=n_in), rng.uniform(0.5, 2, n_in),
+              rng.normal(size=n_out), rng.uniform(0.5, 2, n_out), {"kind": "state"})
+    so = tmp_path / "runtime.so"
+    subprocess.run(["gcc", *STRICT, "-shared", "-fPIC", str(REPO / "c_runtime" / "nhmpc_runtime.c"), "-o", str(so), "-lm"],
+                   check=True)
+    lib = ctypes.CDLL(str(so))
+    dbl = ctypes.POINTER(ctypes.c_double)
+    keep = [np.ascontiguousarray(W.T.ravel()) for W in net.weights] + [np.ascontiguousarray(b) for b in net.biases]
+    ptr = lambda a: a.ctypes.data_as(dbl)  # noqa: E731
+    W = (dbl * len(net.weights))(*[ptr(a) for a in keep[:len(net.weights)]])
+    b = (dbl * len(net.weights))(*[ptr(a) for a in keep[len(net.weights):]])
+    stats = [np.ascontiguousarray(a, dtype=float) for a in (net.in_mean, net.in_std, net.out_mean, net.out_std)]
+    c_dims = (ctypes.c_int * len(dims))(*dims)
+    m = _CMLP(len(net.weights), c_dims, W, b, *[ptr(a) for a in stats])
+    work = np.zeros(lib.nhmpc_mlp_work_size(ctypes.byref(m)))
+    x_sym = ca.MX.sym("x", n_in)
+    c_sym = ca.MX.sym("c", n_out)
+    y_sym = net.casadi_function()(x_sym)
+    ref = ca.Function("ref", [x_sym, c_sym], [y_sym, ca.jacobian(y_sym, x_sym), ca.hessian(ca.dot(c_sym, y_sym), x_sym)[0]])
+    for _ in range(5):
+        x, c = rng.normal(size=n_in) * 2, rng.normal(size=n_out)
+        y, J, H = np.zeros(n_out), np.zeros(n_out * n_in), np.zeros(n_in * n_in)
+        lib.nhmpc_mlp_eval(ctypes.byref(m), ptr(x), ptr(y), ptr(J), ptr(work))
+        lib.nhmpc_mlp_curvature(ctypes.byref(m), ptr(c), ptr(H), ptr(work))
+        y_ref, J_ref, H_ref = (np.asarray(v) for v in ref(x, c))
+        np.testing.assert_allclose(y, y_ref.ravel(), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(J.reshape(n_in, n_out).T, J_ref, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(H.reshape(n_in, n_in).T, H_ref, rtol=1e-10, atol=1e-11)
 
 
 def test_hessian_passed_as_lower_triangle(nh_ocp):
