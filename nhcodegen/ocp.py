@@ -40,6 +40,10 @@ NETWORK_KIND = {"nh": "state", "nh-nobounds": "state", "cost": "cost", "imitatio
 DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
     "tol": 1e-8,
     "max_iter": 3000,
+    # refine a KKT solve only when its residual asks for it (IPOPT still checks it): the default
+    # 1 always spends a second back-solve and residual. Same iterates on the swing-up, -6 % of
+    # the instructions of the nh (8, 22) closed loop (callgrind).
+    "min_refinement_steps": 0,
 }
 
 
