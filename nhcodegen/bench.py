@@ -23,6 +23,7 @@ from .build import build
 from .codegen import RUNTIME_DEFAULTS, BuildSettings
 from .controllers import PythonMPC
 from .ocp import OCP, OCPSpec
+from .errors import NhError
 from .problem import load_problem
 
 PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
@@ -85,9 +86,29 @@ def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
     return float(np.median(slow[:k] / fast[:k])) if k else float("nan")
 
 
+def horizon_scaling(problem_ref: str, models: dict[int, str], out_dir: Path, steps: int) -> list[dict[str, Any]]:
+    """C baseline N against C NH (M, N - M), each N with its own network, one interleaved pair per N."""
+    problem = load_problem(problem_ref)
+    M, rows = problem.short_horizon, []
+    for N, model in sorted(models.items()):
+        if N <= M:
+            raise NhError(f"--scaling {N}: the full horizon must exceed the problem's M = {M}")
+        nh_dir, base_dir = out_dir / f"scaling_nh_{M}_{N - M}", out_dir / f"scaling_baseline_{N}"
+        build(BuildSettings("nh", M, N - M, problem_ref, model), nh_dir)
+        build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
+        with CController(base_dir) as base, CController(nh_dir) as nh:
+            runs = interleaved(problem, {"c_baseline": base, "c_nh": nh}, steps)
+        row = {"N": N, "M": M, "model": model, "ratio": _ratio(runs["c_baseline"]["ms"], runs["c_nh"]["ms"])}
+        for n, r in runs.items():
+            row[n] = {"median_ms": float(np.median(r["ms"])), "iterations": r["iterations"], "cost": r["cost"],
+                      "feasible": r["feasible"], "floor_median_ms": ipopt_floor(r)["floor_ms"]["median"]}
+        rows.append(row)
+    return rows
+
+
 def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True,
           datagen_samples: int = 1000, train_epochs: int = 50, problem_ref: str = "pendulum",
-          model: str | None = None) -> dict[str, Any]:
+          model: str | None = None, scaling: dict[int, str] | None = None) -> dict[str, Any]:
     """The figures for any problem: NH (M, N - M) with its shipped or given network against the
     baseline N, both the problem's own horizons."""
     out_dir = Path(out_dir)
@@ -153,6 +174,9 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
             if isinstance(c, CController):
                 c.close()
     result["runtime_defaults"] = RUNTIME_DEFAULTS
+    if scaling:
+        say(f"horizon scaling: N = {', '.join(map(str, sorted(scaling)))}")
+        result["horizon_scaling"] = horizon_scaling(problem_ref, scaling, out_dir, steps)
 
     say("datagen throughput")
     from .dataset import DataSpec, build_c_engine, generate
@@ -215,6 +239,14 @@ def format_table(r: dict[str, Any]) -> str:
                  "generated functions, i.e. the solve with free functions)")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
+    if r.get("horizon_scaling"):
+        lines += ["", "horizon scaling (each N its own network; C medians in ms, IPOPT floor in brackets):",
+                  f"  {'N':>4}{'M':>4}{'baseline':>18}{'nh':>18}{'iters b/nh':>13}{'baseline/nh':>13}"]
+        for row in r["horizon_scaling"]:
+            b, n = row["c_baseline"], row["c_nh"]
+            lines.append(f"  {row['N']:>4}{row['M']:>4}{b['median_ms']:>9.3f} ({b['floor_median_ms']:.3f})"
+                         f"{n['median_ms']:>9.3f} ({n['floor_median_ms']:.3f}){b['iterations']:>7}/{n['iterations']:<5}"
+                         f"{row['ratio']:>12.2f}x")
     verdict = nh_verdict(r)
     if verdict:
         lines.append(verdict)

@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
     p.add_argument("--problem", default="pendulum", help="built-in name or model file: nh (M, N - M) against baseline N, the problem's horizons")
     p.add_argument("--model", default=None, help="state network of the nh controller (default: the shipped one)")
+    p.add_argument("--scaling", default=None, metavar="N=MODEL,...",
+                   help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own network")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility and bound satisfaction", formatter_class=fmt)
@@ -308,8 +310,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for name in ("steps", "datagen_samples", "train_epochs"):
         if getattr(args, name) < 1 or (name == "datagen_samples" and args.datagen_samples < 6):
             raise NhError(f"--{name.replace('_', '-')} {getattr(args, name)}: too small")
+    scaling = {}
+    for item in (args.scaling or "").split(","):
+        if not item.strip():
+            continue
+        n, sep, path = item.partition("=")
+        if not sep or not n.strip().isdigit() or not path.strip():
+            raise NhError(f"--scaling {item!r}: expected N=MODEL (a full horizon and its state network), comma separated")
+        scaling[int(n)] = path.strip()
     r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
-              train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model)
+              train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model, scaling=scaling or None)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

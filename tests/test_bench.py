@@ -3,13 +3,20 @@
 import json
 import math
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 
 
 def test_bench_json_is_well_formed(tmp_path):
+    shipped = REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz"
     proc = run_cli("bench", "--steps", 15, "--datagen-samples", 40, "--train-epochs", 2, "-o", tmp_path / "b", "--json",
-                   check=True, timeout=900)
+                   "--problem", "pendulum", "--model", shipped, check=True, timeout=900)
     r = json.loads(proc.stdout)
+    assert r["problem"] == "pendulum" and r["horizons"] == {"N": 30, "M": 8} and r["model"] == str(shipped)
+    # the IPOPT floor: per step the solve minus the time in the generated functions
+    assert set(r["ipopt_floor"]) == {"c_nh", "c_baseline"}
+    for name, f in r["ipopt_floor"].items():
+        assert 0 < f["floor_ms"]["median"] <= r["closed_loops"][name]["solve_ms"]["median"], name
+        assert 0 < f["function_share"] < 1 and f["functions_ms"]["median"] > 0, name
     assert set(r["closed_loops"]) == {"c_nh", "c_nh_primal", "c_nh_mumps", "c_nh_mumps_primal", "c_baseline",
                                       "c_baseline_primal", "c_baseline_mumps", "python_baseline", "c_nh_tol6",
                                       "python_baseline_tol6"}
