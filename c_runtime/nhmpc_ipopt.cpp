@@ -17,6 +17,8 @@
 #include <ctime>
 #include <mutex>
 #include <new>
+#include <vector>
+#include <algorithm>
 
 #include "IpIpoptApplication.hpp"
 #include "IpTNLP.hpp"
@@ -169,10 +171,15 @@ struct nhmpc_ipopt {
     Ipopt::SmartPtr<Ipopt::IpoptApplication> app;
     Ipopt::SmartPtr<CallbackTNLP> tnlp;
     nhmpc_nlp nlp;
+    void *user = nullptr;
     bool solved_once = false;
     bool own_kkt_solver = false;
     double cold_mu = 0.1;  // IPOPT's mu_init for solves from scratch (its default)
     double warm_mu = 0.0;  // mu_init for solves from the last duals; 0: the same as cold
+    // the same NLP without its last rows (the tail bounds), solved first when lazy (see nhmpc.h)
+    nhmpc_ipopt *relaxed = nullptr;
+    bool lazy = false, rows_needed = false;
+    ~nhmpc_ipopt() { delete relaxed; }
 };
 
 namespace {
@@ -222,6 +229,7 @@ nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user) {
         s->app = new Ipopt::IpoptApplication();
         s->tnlp = new CallbackTNLP(*nlp, user);
         s->nlp = *nlp;
+        s->user = user;
         // silent by default: the console journal takes print_level when Initialize runs
         s->app->Options()->SetIntegerValue("print_level", 0);
         s->app->Options()->SetStringValue("sb", "yes");
@@ -248,6 +256,7 @@ void nhmpc_ipopt_free(nhmpc_ipopt *s) {
 
 int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
     if (s == nullptr || name == nullptr) return 0;
+    if (s->relaxed != nullptr && !nhmpc_ipopt_set_int(s->relaxed, name, value)) return 0;
     try {
         if (!s->app->Options()->SetIntegerValue(name, value)) return 0;
         // the console journal reads print_level only in Initialize
@@ -260,6 +269,7 @@ int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
 
 int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
     if (s == nullptr || name == nullptr) return 0;
+    if (s->relaxed != nullptr && !nhmpc_ipopt_set_num(s->relaxed, name, value)) return 0;
     try {
         if (!s->app->Options()->SetNumericValue(name, value)) return 0;
         if (std::strcmp(name, "mu_init") == 0) s->cold_mu = value;
@@ -271,18 +281,21 @@ int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
 
 int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *s, int wall_clock, double seconds) {
     if (s == nullptr || !(seconds >= 0.0) || !std::isfinite(seconds)) return 0;
+    if (s->relaxed != nullptr) nhmpc_ipopt_set_time_limit(s->relaxed, wall_clock, seconds);
     (wall_clock ? s->tnlp->wall_limit : s->tnlp->cpu_limit) = seconds;
     return 1;
 }
 
 int nhmpc_ipopt_set_warm_mu_init(nhmpc_ipopt *s, double mu) {
     if (s == nullptr || !(mu > 0.0) || !std::isfinite(mu)) return 0;
+    if (s->relaxed != nullptr) nhmpc_ipopt_set_warm_mu_init(s->relaxed, mu);
     s->warm_mu = mu;
     return 1;
 }
 
 int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *s, int own) {
     if (s == nullptr) return 0;
+    if (s->relaxed != nullptr && !nhmpc_ipopt_use_kkt_solver(s->relaxed, own)) return 0;
     try {
         return select_kkt_solver(s, own != 0) ? 1 : 0;
     } catch (...) {
@@ -292,6 +305,7 @@ int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *s, int own) {
 
 int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
     if (s == nullptr || name == nullptr || value == nullptr) return 0;
+    if (s->relaxed != nullptr && !nhmpc_ipopt_set_str(s->relaxed, name, value)) return 0;
     try {
         return s->app->Options()->SetStringValue(name, value) ? 1 : 0;
     } catch (...) {
@@ -299,8 +313,12 @@ int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
     }
 }
 
-int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
-                      double *objective, int *iterations) {
+}  // extern "C"
+
+namespace {
+
+int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals, double *objective,
+               int *iterations) {
     *objective = NAN;
     *iterations = 0;
     if (s == nullptr) return Ipopt::Internal_Error;
@@ -338,6 +356,94 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     *iterations = t.iterations;
     if (t.timed_out) return Ipopt::Maximum_CpuTime_Exceeded;
     return static_cast<int>(status);
+}
+
+bool solved(int status) { return status == Ipopt::Solve_Succeeded || status == Ipopt::Solved_To_Acceptable_Level; }
+
+// The rows the relaxed NLP leaves out hold at x, to IPOPT's own bound relaxation (bound_relax_factor).
+bool dropped_rows_hold(nhmpc_ipopt *s, const double *x) {
+    const int m = s->nlp.m, m_r = s->relaxed->nlp.m;
+    std::vector<double> g(static_cast<size_t>(m));
+    if (s->nlp.eval_g(s->user, x, g.data()) == 0) return false;
+    for (int j = m_r; j < m; ++j) {
+        const double lo = s->nlp.g_l[j], hi = s->nlp.g_u[j];
+        if (!(g[j] >= lo - 1e-8 * std::fmax(1.0, std::fabs(lo)) && g[j] <= hi + 1e-8 * std::fmax(1.0, std::fabs(hi))))
+            return false;
+    }
+    return true;
+}
+
+}  // namespace
+
+extern "C" {
+
+int nhmpc_ipopt_add_relaxed(nhmpc_ipopt *s, const nhmpc_nlp *relaxed) {
+    if (s == nullptr || relaxed == nullptr || s->relaxed != nullptr || relaxed->n != s->nlp.n || relaxed->m >= s->nlp.m)
+        return 0;
+    s->relaxed = nhmpc_ipopt_create(relaxed, s->user);
+    return s->relaxed != nullptr ? 1 : 0;
+}
+
+int nhmpc_ipopt_set_lazy(nhmpc_ipopt *s, int on) {
+    if (s == nullptr || (on != 0 && s->relaxed == nullptr)) return 0;
+    s->lazy = on != 0;
+    s->rows_needed = false;
+    return 1;
+}
+
+int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
+                      double *objective, int *iterations) {
+    if (s == nullptr || !s->lazy || s->relaxed == nullptr) return solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations);
+    const size_t n = static_cast<size_t>(s->nlp.n), m = static_cast<size_t>(s->nlp.m), m_r = static_cast<size_t>(s->relaxed->nlp.m);
+    int relaxed_iterations = 0;
+    double relaxed_callbacks = 0.0;
+    const bool tried_relaxed = !s->rows_needed;
+    if (tried_relaxed) {
+        try {
+            std::vector<double> start(x, x + n), duals(mult_g, mult_g + m), lower(z_l, z_l + n), upper(z_u, z_u + n);
+            // the relaxed NLP's rows are the first m_r: it reads and writes the first m_r multipliers
+            const int status = solve_once(s->relaxed, x, mult_g, z_l, z_u, warm_duals, objective, &relaxed_iterations);
+            relaxed_callbacks = s->relaxed->tnlp->callback_seconds;
+            if (solved(status) && dropped_rows_hold(s, x)) {
+                std::fill(mult_g + m_r, mult_g + m, 0.0);  // the rows are inactive: zero multipliers
+                *iterations = relaxed_iterations;
+                s->tnlp->callback_seconds = relaxed_callbacks;
+                return status;
+            }
+            if (s->relaxed->tnlp->timed_out) {  // no time left for a second solve
+                *iterations = relaxed_iterations;
+                s->tnlp->callback_seconds = relaxed_callbacks;
+                return status;
+            }
+            std::copy(start.begin(), start.end(), x);  // solve with the rows, from the same start
+            std::copy(duals.begin(), duals.end(), mult_g);
+            std::copy(lower.begin(), lower.end(), z_l);
+            std::copy(upper.begin(), upper.end(), z_u);
+        } catch (...) {
+            return Ipopt::Insufficient_Memory;
+        }
+    }
+    // the time limits hold for the two solves together: the second gets what the first left
+    CallbackTNLP &full = *s->tnlp;
+    const double cpu_limit = full.cpu_limit, wall_limit = full.wall_limit;
+    if (tried_relaxed) {
+        const CallbackTNLP &first = *s->relaxed->tnlp;
+        const double cpu_used = double(std::clock() - first.cpu_start) / CLOCKS_PER_SEC;
+        const double wall_used = std::chrono::duration<double>(std::chrono::steady_clock::now() - first.wall_start).count();
+        if (cpu_limit > 0.0) full.cpu_limit = std::fmax(1e-9, cpu_limit - cpu_used);
+        if (wall_limit > 0.0) full.wall_limit = std::fmax(1e-9, wall_limit - wall_used);
+    }
+    const int status = solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations);
+    full.cpu_limit = cpu_limit;
+    full.wall_limit = wall_limit;
+    *iterations += relaxed_iterations;
+    s->tnlp->callback_seconds += relaxed_callbacks;
+    if (solved(status)) {  // keep the rows while any of their multipliers matters
+        double largest = 0.0;
+        for (size_t j = m_r; j < m; ++j) largest = std::fmax(largest, std::fabs(mult_g[j]));
+        s->rows_needed = largest > 1e-6;
+    }
+    return status;
 }
 
 double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0.0 : s->tnlp->callback_seconds; }

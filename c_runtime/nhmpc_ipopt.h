@@ -65,6 +65,14 @@ int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *solver, int wall_clock, double secon
 int nhmpc_ipopt_solve(nhmpc_ipopt *solver, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
                       double *objective, int *iterations);
 
+/* Lazy rows: `relaxed` is the same NLP (same n, callbacks' user) without its last rows; with
+ * lazy on, a solve tries it first and keeps its solution when the left-out rows hold there (then
+ * it is a KKT point of the full NLP with zero multipliers on them), else solves the full NLP from
+ * the same start and keeps using it while those rows' multipliers exceed 1e-6. Options set
+ * later apply to both. 1 on success, 0 otherwise (lazy = 1 needs a relaxed NLP). */
+int nhmpc_ipopt_add_relaxed(nhmpc_ipopt *solver, const nhmpc_nlp *relaxed);
+int nhmpc_ipopt_set_lazy(nhmpc_ipopt *solver, int on);
+
 /* Wall-clock seconds the last solve spent inside the NLP callbacks (the generated functions);
  * the rest of its time is IPOPT's own (the "IPOPT floor": the solve with free functions). */
 double nhmpc_ipopt_callback_time(const nhmpc_ipopt *solver);

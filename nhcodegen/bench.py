@@ -140,6 +140,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         "c_baseline_mumps": (base_dir, {"linear_solver_mumps": 1}),
         # a control-grade tolerance (not the default): compared with the Python baseline at the same tol
         "c_nh_tol6": (nh_dir, {"tol": 1e-6}),
+        # the tail-bound rows in every solve (lazy_tail_rows 0: before the lazy tail bounds)
+        "c_nh_rows": (nh_dir, {"lazy_tail_rows": 0}),
     }
     # Each comparison runs as its own interleaved pair: a pair shares the machine's noise, and
     # no third controller evicts the pair's code and data from the caches between its steps (in
@@ -147,14 +149,15 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     # A controller's figures come from the first pair it is in.
     pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_mumps_primal", "c_nh"),  # the targets; before/after
              ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
-             ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6")]
+             ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6"), ("c_nh_rows", "c_nh")]
     controllers: dict[str, Any] = {}
     result["closed_loops"], result["ratios"] = {}, {}
     try:
         for name, (build_dir, options) in variants.items():
             controllers[name] = CController(build_dir)
             for k, v in options.items():
-                if controllers[name].set_option(k, v) != 0:
+                c = controllers[name]
+                if (c.set_lazy_tail_rows(bool(v)) if k == "lazy_tail_rows" else c.set_option(k, v)) != 0:
                     raise RuntimeError(f"option {k} rejected")
         controllers["python_baseline"] = PythonMPC(OCP(problem, OCPSpec("baseline", N)))
         controllers["python_baseline_tol6"] = PythonMPC(OCP(problem, OCPSpec("baseline", N), ipopt_options={"tol": 1e-6}))

@@ -152,6 +152,12 @@ class CController:
         seconds = self.ffi.new("double *")
         return float(seconds[0]) if self.lib.nhmpc_get_callback_time(self.handle, seconds) == 0 else float("nan")
 
+    def set_lazy_tail_rows(self, on: bool) -> int:
+        """Lazy tail bounds on or off (nhmpc_set_lazy_tail_rows); -1 for a build without them."""
+        if not hasattr(self.lib, "nhmpc_set_lazy_tail_rows"):
+            return -1
+        return int(self.lib.nhmpc_set_lazy_tail_rows(self.handle, 1 if on else 0))
+
     def last_status(self) -> tuple[int, int]:
         return int(self._info.status), int(self._info.ipopt_status)
 

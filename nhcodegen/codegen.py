@@ -127,6 +127,11 @@ def generated_functions(ocp: OCP) -> dict[str, ca.Function]:
         fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
     else:
         fns = {f"nhmpc_{n}": _named(split[n], f"nhmpc_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
+        relaxed = ocp.relaxed()
+        if relaxed is not None:  # f and grad_f are the same; g, its Jacobian and the Hessian lose the tail rows
+            rsplit = relaxed.split_functions()
+            fns.update({f"nhmpc_relaxed_{n}": _named(rsplit[n], f"nhmpc_relaxed_{n}")
+                        for n in ("nlp_g", "nlp_jac_g", "nlp_hess_l", "tail_adjoint")})
     step = ocp.problem.step_function()
     fns["nhmpc_step"] = _named(step, "nhmpc_step")
     if ocp.tail_function is not None:
@@ -199,7 +204,18 @@ def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
         # CasADi gives the upper triangle; IPOPT wants the lower: swap row and column
         "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row(),
         "functions": sorted(fns),
+        "relaxed": _relaxed_sparsity(fns),
     }
+
+
+def _relaxed_sparsity(fns: dict[str, ca.Function]) -> dict[str, Any] | None:
+    if "nhmpc_relaxed_nlp_jac_g" not in fns:
+        return None
+    jac, hess = fns["nhmpc_relaxed_nlp_jac_g"].sparsity_out(1), fns["nhmpc_relaxed_nlp_hess_l"].sparsity_out(0)
+    if not hess.is_triu():
+        raise RuntimeError("CasADi returned a Hessian that is not upper triangular")
+    return {"nnz_jac": jac.nnz(), "jac_row": jac.row(), "jac_col": jac.get_col(),
+            "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row()}
 
 
 # ---- stage: render the templates --------------------------------------------------
@@ -257,7 +273,20 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
         **network_context(ocp),
+        "relaxed": relaxed_context(ocp, exported.get("relaxed")),
     }
+
+
+def relaxed_context(ocp: OCP, sparsity: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The nh problem without tail rows, for the lazy tail bounds (OCP.relaxed)."""
+    relaxed = ocp.relaxed()
+    if relaxed is None or sparsity is None:
+        return None
+    order = relaxed.kkt_elimination_order()
+    return {"n_g": relaxed.n_g, "lbg": c_array(relaxed.lbg), "ubg": c_array(relaxed.ubg),
+            "nnz_jac": sparsity["nnz_jac"], "jac_row": c_int_array(sparsity["jac_row"]), "jac_col": c_int_array(sparsity["jac_col"]),
+            "nnz_hess": sparsity["nnz_hess"], "hess_row": c_int_array(sparsity["hess_row"]),
+            "hess_col": c_int_array(sparsity["hess_col"]), "kkt_order": c_int_array(order), "kkt_dim": len(order)}
 
 
 def render(context: dict[str, Any], out_dir: Path) -> list[str]:

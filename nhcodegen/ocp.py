@@ -187,6 +187,17 @@ class OCP:
         opts = {"ipopt": ipopt, "print_time": False, "expand": expand, "error_on_fail": False}
         return ca.nlpsol(f"nhmpc_{self.spec.controller.replace('-', '_')}", "ipopt", self.nlp, opts)
 
+    def relaxed(self) -> "OCP | None":
+        """The nh problem without its tail-bound rows (nh-nobounds, same network), or None.
+
+        A solution of it whose tail satisfies the bounds is a KKT point of the bounded problem
+        (the rows inactive, multipliers zero): the C controller can solve it first and keep the
+        hard bounds exactly (nhmpc_set_lazy_tail_rows)."""
+        if self.spec.controller != "nh":
+            return None
+        return OCP(self.problem, dataclasses.replace(self.spec, controller="nh-nobounds"), self.network,
+                   ipopt_options=self.ipopt_options)
+
     def split_functions(self) -> dict[str, ca.Function] | None:
         """The NLP functions with the network's value y, Jacobian J = dy/dx_M and curvature
         Hc = sum_i c_i d2y_i/dx_M2 as inputs (computed once per point by the C runtime's MLP

@@ -133,8 +133,13 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         # lockstep runs the C controller that way too; the closed loops then compare the C
         # controller as built (its own runtime defaults, e.g. the dual warm start) with the twin
         _set_options(c, {"warm_start": 0})
+        # the twin solves with the tail-bound rows every time: so does the lockstep (the lazy tail
+        # bounds of the C controller as built give the same solutions, compared in the closed loops)
+        lazy = c.set_lazy_tail_rows(False) == 0
         ls = lockstep(problem, py, c, steps, progress)
         _set_options(c, c.manifest["ocp"].get("runtime_defaults", {}))
+        if lazy:
+            c.set_lazy_tail_rows(True)
         loop_py = run_closed_loop(problem, py, steps=steps)
         loop_c = run_closed_loop(problem, c, steps=steps)
     finally:

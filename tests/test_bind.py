@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 from nhcodegen.bind import CController
 
 
@@ -129,3 +129,48 @@ def test_verify_catches_a_perturbed_build(short_build, tmp_path):
     proc = run_cli("verify", bad, "--steps", 40)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     assert "FAILED" in proc.stdout and "max_objective_rel_diff" in proc.stdout
+
+
+NARROW_TRACK = """import dataclasses
+from nhcodegen.problems.pendulum import problem as pendulum
+
+
+def problem():
+    p = pendulum()
+    return dataclasses.replace(p, name="narrow_track", x_lb=[-1.2, *list(p.x_lb)[1:]], x_ub=[1.2, *list(p.x_ub)[1:]])
+"""
+
+
+def _loop(problem, c, steps):
+    from nhcodegen.bench import interleaved
+
+    return interleaved(problem, {"c": c}, steps)["c"]
+
+
+@pytest.mark.parametrize("narrow", [False, True])
+def test_lazy_tail_bounds_same_closed_loop(nh_build, tmp_path, narrow):
+    """Lazy tail bounds (the default) against the rows in every solve: the same closed loop, where the
+    bounds never bind (the swing-up) and where they do (a track of |p| <= 1.2: without them the plant
+    leaves the box, so the fallback to the rows must happen)."""
+    from nhcodegen.problem import load_problem
+
+    build_dir, problem = nh_build, load_problem("pendulum")
+    if narrow:
+        model = tmp_path / "narrow_track.py"
+        model.write_text(NARROW_TRACK)
+        build_dir = tmp_path / "nh_narrow"
+        run_cli("build", "--problem", model, "--horizon", 8, "--tail", 22, "--model",
+                REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz", "-o", build_dir, check=True)
+        problem = load_problem(str(model))
+    steps = 60
+    with CController(build_dir) as lazy, CController(build_dir) as rows:
+        assert rows.set_lazy_tail_rows(False) == 0
+        a, b = _loop(problem, lazy, steps), _loop(problem, rows, steps)
+    assert a["feasible"] and b["feasible"] and a["steps"] == b["steps"] == steps
+    assert abs(a["cost"] - b["cost"]) <= 1e-6 * b["cost"], (a["cost"], b["cost"])
+
+
+def test_lazy_tail_bounds_only_with_tail_rows(short_build):
+    with CController(short_build) as c:
+        assert c.set_lazy_tail_rows(True) == 23  # NHMPC_INVALID_OPTION: no tail rows
+        assert c.set_lazy_tail_rows(False) == 0
