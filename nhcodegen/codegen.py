@@ -6,7 +6,9 @@ needs), :func:`render` (templates with numbers from emitters), :func:`write_mani
 :mod:`nhcodegen.build` runs them in order and then CMake.
 
 The NLP functions are taken from the very ``casadi.nlpsol`` object the pure-Python
-backend solves with (``get_function``), so both backends evaluate the same functions.
+backend solves with (``get_function``), so both backends evaluate the same functions;
+with a network, from ``OCP.split_functions`` (the same NLP, the network's value and
+derivatives as inputs computed by the runtime's MLP kernel; equal to rounding).
 """
 
 from __future__ import annotations
@@ -31,8 +33,6 @@ from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL
 C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
-# Options every generated controller starts with (nhmpc_set_option names; see options.py).
-RUNTIME_DEFAULTS = options.defaults()
 
 
 def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
@@ -61,9 +61,10 @@ def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
 
 
 def runtime_defaults(ocp: OCP) -> dict[str, float]:
-    """RUNTIME_DEFAULTS, plus MUMPS where nhcodegen's KKT solver does not fit (kkt_solver_choice)."""
+    """The options the controller starts with (options.py), plus MUMPS where nhcodegen's KKT solver
+    does not fit (kkt_solver_choice)."""
     own, _ = kkt_solver_choice(ocp)
-    return {**RUNTIME_DEFAULTS, **({} if own else {"linear_solver_mumps": 1})}
+    return {**options.defaults(ocp.has_tail_rows), **({} if own else {"linear_solver_mumps": 1})}
 # template -> output file; the table is the whole rendering step
 TEMPLATE_MAP = {
     "nhmpc.h.j2": "nhmpc.h",
@@ -116,8 +117,17 @@ def _named(fn: ca.Function, name: str) -> ca.Function:
 
 
 def generated_functions(ocp: OCP) -> dict[str, ca.Function]:
-    solver = ocp.nlpsol(expand=False)
-    fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+    split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
+    if split is None:
+        solver = ocp.nlpsol(expand=False)
+        fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+    else:
+        fns = {f"nhmpc_{n}": _named(split[n], f"nhmpc_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
+        relaxed = ocp.relaxed()
+        if relaxed is not None:  # f and grad_f are the same; g, its Jacobian and the Hessian lose the tail rows
+            rsplit = relaxed.split_functions()
+            fns.update({f"nhmpc_relaxed_{n}": _named(rsplit[n], f"nhmpc_relaxed_{n}")
+                        for n in ("nlp_g", "nlp_jac_g", "nlp_hess_l", "tail_adjoint")})
     step = ocp.problem.step_function()
     fns["nhmpc_step"] = _named(step, "nhmpc_step")
     if ocp.tail_function is not None:
@@ -190,7 +200,18 @@ def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
         # CasADi gives the upper triangle; IPOPT wants the lower: swap row and column
         "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row(),
         "functions": sorted(fns),
+        "relaxed": _relaxed_sparsity(fns),
     }
+
+
+def _relaxed_sparsity(fns: dict[str, ca.Function]) -> dict[str, Any] | None:
+    if "nhmpc_relaxed_nlp_jac_g" not in fns:
+        return None
+    jac, hess = fns["nhmpc_relaxed_nlp_jac_g"].sparsity_out(1), fns["nhmpc_relaxed_nlp_hess_l"].sparsity_out(0)
+    if not hess.is_triu():
+        raise RuntimeError("CasADi returned a Hessian that is not upper triangular")
+    return {"nnz_jac": jac.nnz(), "jac_row": jac.row(), "jac_col": jac.get_col(),
+            "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row()}
 
 
 # ---- stage: render the templates --------------------------------------------------
@@ -209,6 +230,22 @@ def ipopt_option_rows(ipopt_options: dict[str, Any]) -> list[tuple[str, str, str
         else:
             rows.append((name, "num", c_double(value)))
     return rows
+
+
+def network_context(ocp: OCP) -> dict[str, Any]:
+    """The network's numbers for the runtime's MLP kernel (nhmpc_mlp), when the NLP has one."""
+    if ocp.split_functions() is None:
+        return {"network": None}
+    net = ocp.network
+    dims = [net.n_in] + [W.shape[0] for W in net.weights]
+    work = 2 * max(dims) + sum(d * (1 + net.n_in) for d in dims[1:-1])  # = nhmpc_mlp_work_size
+    return {"network": {
+        "n_layers": len(net.weights), "dims": c_int_array(dims), "n_out": net.n_out, "work": work,
+        "weights": [c_array(W.T) for W in net.weights],  # column-major: the kernel works by columns
+        "biases": [c_array(b) for b in net.biases],
+        "in_mean": c_array(net.in_mean), "in_std": c_array(net.in_std),
+        "out_mean": c_array(net.out_mean), "out_std": c_array(net.out_std),
+        "x_M": ocp.x_index[ocp.M][0]}}
 
 
 def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[str, Any]:
@@ -233,8 +270,22 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
         "options": [{"name": o.name, "check": o.c_check("value"), "apply": o.apply, "range": o.range_text(),
-                     "doc": o.doc} for o in options.RUNTIME_OPTIONS],
+                     "doc": o.doc} for o in options.for_controller(ocp.has_tail_rows)],
+        **network_context(ocp),
+        "relaxed": relaxed_context(ocp, exported.get("relaxed")),
     }
+
+
+def relaxed_context(ocp: OCP, sparsity: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The nh problem without tail rows, for the lazy tail bounds (OCP.relaxed)."""
+    relaxed = ocp.relaxed()
+    if relaxed is None or sparsity is None:
+        return None
+    order = relaxed.kkt_elimination_order()
+    return {"n_g": relaxed.n_g, "lbg": c_array(relaxed.lbg), "ubg": c_array(relaxed.ubg),
+            "nnz_jac": sparsity["nnz_jac"], "jac_row": c_int_array(sparsity["jac_row"]), "jac_col": c_int_array(sparsity["jac_col"]),
+            "nnz_hess": sparsity["nnz_hess"], "hess_row": c_int_array(sparsity["hess_row"]),
+            "hess_col": c_int_array(sparsity["hess_col"]), "kkt_order": c_int_array(order), "kkt_dim": len(order)}
 
 
 def render(context: dict[str, Any], out_dir: Path) -> list[str]:
@@ -286,7 +337,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
         "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
-        "runtime_options": [o.as_dict() for o in options.RUNTIME_OPTIONS],
+        "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)],
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
@@ -305,7 +356,7 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
                 "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
                 "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason,
-                "runtime_options": [o.as_dict() for o in options.RUNTIME_OPTIONS]},
+                "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)]},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "file": NETWORK_FILE,

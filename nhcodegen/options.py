@@ -25,8 +25,9 @@ APPLY_WARM_MU = "warm_mu"            # the adapter: mu_init of solves that start
 APPLY_KKT_SOLVER = "kkt_solver"      # the adapter: MUMPS (1) or nhcodegen's KKT solver (0)
 APPLY_CPU_TIME = "cpu_time"          # the adapter: per-solve limit in process CPU time
 APPLY_WALL_TIME = "wall_time"        # the adapter: per-solve limit in wall-clock time
+APPLY_LAZY_TAIL_ROWS = "lazy_tail_rows"  # the adapter: solve without the tail-bound rows first
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
-          APPLY_WALL_TIME)
+          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS)
 
 POSITIVE_MAX = 1e20  # the largest value a positive real option accepts
 
@@ -48,6 +49,7 @@ class RuntimeOption:
     low_open: bool = False
     integer: bool = False
     default: float | None = None
+    only_with_tail_rows: bool = False  # an option of controllers with tail-bound rows (nh) only
 
     def __post_init__(self) -> None:
         if self.apply not in _APPLY:
@@ -128,14 +130,23 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "1: IPOPT's MUMPS (set before the first solve, or the next solve re-analyses)", integer=True),
     _positive("warm_start_mu_init", "initial barrier parameter of the solves that start from the last duals",
               APPLY_WARM_MU, default=WARM_MU_INIT),
+    RuntimeOption("lazy_tail_rows", 0, 1, APPLY_LAZY_TAIL_ROWS, "1: solve without the tail-bound rows first and keep "
+                  "that solution when its network tail satisfies the bounds (a KKT point of the bounded problem), else "
+                  "solve with the rows from the same start; 0: the rows in every solve. The hard bounds hold either way",
+                  integer=True, default=1, only_with_tail_rows=True),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}
 
 
-def defaults() -> dict[str, float]:
-    """The options every controller starts with (in table order)."""
-    return {o.name: o.default for o in RUNTIME_OPTIONS if o.default is not None}
+def for_controller(tail_rows: bool) -> tuple[RuntimeOption, ...]:
+    """The options of one controller, in table order: those of tail-bound rows only where it has them."""
+    return tuple(o for o in RUNTIME_OPTIONS if tail_rows or not o.only_with_tail_rows)
+
+
+def defaults(tail_rows: bool = False) -> dict[str, float]:
+    """The options a controller starts with (in table order)."""
+    return {o.name: o.default for o in for_controller(tail_rows) if o.default is not None}
 
 
 def ipopt_warm_start_options() -> dict[str, Any]:

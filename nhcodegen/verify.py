@@ -142,7 +142,14 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         if steps < 1:
             raise NhError(f"--steps {steps}: must be a positive integer")
         t0 = time.perf_counter()
+        # the twin solves with the tail-bound rows every time: so does the lockstep (the lazy tail
+        # bounds of the C controller as built give the same solutions, compared in the closed loops)
+        lazy = c.manifest["ocp"].get("runtime_defaults", {}).get("lazy_tail_rows", 0)
+        if lazy:
+            c.set_option("lazy_tail_rows", 0)
         ls = lockstep(problem, py, c, steps, progress)
+        if lazy:
+            c.set_option("lazy_tail_rows", 1)
         loop_py = run_closed_loop(problem, py, steps=steps)
         loop_c = run_closed_loop(problem, c, steps=steps)
     finally:

@@ -9,7 +9,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 from nhcodegen.bind import CController
 
 
@@ -87,10 +87,10 @@ def _edge_values(option):
 
 def test_every_option_follows_the_table(short_build):
     """The C dispatch accepts exactly what nhcodegen.options says, option by option and edge by edge."""
-    from nhcodegen.options import RUNTIME_OPTIONS
+    from nhcodegen.options import for_controller
 
     with CController(short_build) as c:
-        for option in RUNTIME_OPTIONS:
+        for option in for_controller(tail_rows=False):
             outcomes = set()
             for value in _edge_values(option):
                 status = c.set_option(option.name, float(value))
@@ -240,3 +240,49 @@ def test_stray_ipopt_opt_in_the_working_directory_is_ignored(short_build, tmp_pa
         s = json.loads(proc.stdout)  # nothing but the JSON on stdout
         assert s["steps_taken"] == 3 and s["feasible"] and s["iterations"]["max"] > 1, s
         assert proc.stderr.strip() == "" and not (tmp_path / "leaked.txt").exists()
+
+
+NARROW_TRACK = """import dataclasses
+from nhcodegen.problems.pendulum import problem as pendulum
+
+
+def problem():
+    p = pendulum()
+    return dataclasses.replace(p, name="narrow_track", x_lb=[-1.2, *list(p.x_lb)[1:]], x_ub=[1.2, *list(p.x_ub)[1:]])
+"""
+
+
+def _loop(problem, c, steps):
+    from nhcodegen.bench import interleaved
+
+    return interleaved(problem, {"c": c}, steps)["c"]
+
+
+@pytest.mark.parametrize("narrow", [False, True])
+def test_lazy_tail_bounds_same_closed_loop(nh_build, tmp_path, narrow):
+    """Lazy tail bounds (the default) against the rows in every solve: the same closed loop, where the
+    bounds never bind (the swing-up) and where they do (a track of |p| <= 1.2: without them the plant
+    leaves the box, so the fallback to the rows must happen)."""
+    from nhcodegen.problem import load_problem
+
+    build_dir, problem = nh_build, load_problem("pendulum")
+    if narrow:
+        model = tmp_path / "narrow_track.py"
+        model.write_text(NARROW_TRACK)
+        build_dir = tmp_path / "nh_narrow"
+        run_cli("build", "--problem", model, "--horizon", 8, "--tail", 22, "--model",
+                REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz", "-o", build_dir, check=True)
+        problem = load_problem(str(model))
+    steps = 60
+    with CController(build_dir) as lazy, CController(build_dir) as rows:
+        assert rows.set_lazy_tail_rows(False) == 0
+        a, b = _loop(problem, lazy, steps), _loop(problem, rows, steps)
+    assert a["feasible"] and b["feasible"] and a["steps"] == b["steps"] == steps
+    assert abs(a["cost"] - b["cost"]) <= 1e-6 * b["cost"], (a["cost"], b["cost"])
+
+
+def test_lazy_tail_bounds_only_with_tail_rows(short_build):
+    with CController(short_build) as c:
+        # not an option of a controller without tail rows (its table has no such row)
+        assert c.set_option("lazy_tail_rows", 1) == 23 and c.set_option("lazy_tail_rows", 0) == 23
+        assert "lazy_tail_rows" not in {o["name"] for o in c.manifest["ocp"]["runtime_options"]}
