@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from . import machine, options
+from . import machine
+from .options import defaults as option_defaults
 from .bind import CController
 from .build import build
 from .codegen import BuildSettings
@@ -176,7 +177,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         for c in controllers.values():
             if isinstance(c, CController):
                 c.close()
-    result["runtime_defaults"] = options.defaults(tail_rows=True)
+    result["runtime_defaults"] = option_defaults(tail_rows=True)
     if scaling:
         say(f"horizon scaling: N = {', '.join(map(str, sorted(scaling)))}")
         result["horizon_scaling"] = horizon_scaling(problem_ref, scaling, out_dir, steps)
