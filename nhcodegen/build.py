@@ -29,7 +29,7 @@ ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     problem = load_problem(settings.problem)
     if settings.controller == "imitation":
-        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
+        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, nh-soft, cost, baseline or short")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
     spec = OCPSpec(settings.controller, settings.horizon, settings.tail, settings.gamma)
     return OCP(problem, spec, network), network

@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="generate the C controller and build libnhmpc.a with CMake", formatter_class=fmt)
     _add_problem(p)
-    p.add_argument("--controller", default="nh", choices=("nh", "nh-nobounds", "cost", "baseline", "short"), help="controller variant")
+    p.add_argument("--controller", default="nh", choices=("nh", "nh-nobounds", "nh-soft", "cost", "baseline", "short"), help="controller variant")
     p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's M; N for baseline)")
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
@@ -105,14 +105,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/bench", help="directory for the bench builds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility and bound satisfaction", formatter_class=fmt)
-    p.add_argument("--controllers", default="nh,baseline", help="comma-separated controllers (pendulum defaults: nh (8, 22), baseline N = 30)")
-    p.add_argument("--backend", default="c", choices=("python", "c"), help="controller backend")
+    p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility, stabilisation, failure causes", formatter_class=fmt)
+    _add_problem(p)
+    p.add_argument("--controllers", default="nh,baseline",
+                   help="comma-separated controllers, each with the problem's horizons (baseline: N; short: M; network controllers: M and tail N - M)")
+    p.add_argument("--model", default=None, help="state network of nh, nh-nobounds and nh-soft (default: the shipped one for the problem and horizons)")
+    p.add_argument("--backend", default="c", choices=("python", "c", "both"), help="controller backend (both: each controller on both, and whether they agree)")
     p.add_argument("--starts", type=int, default=100, help="random initial states")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial states")
     p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default: the problem's)")
-    p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds")
-    p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit of the C controllers [s] (as firmware would set it)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds and the per-start records")
+    p.add_argument("--records", default=None, help="per-start records, one JSON line per start and controller (default: OUTPUT/records.jsonl)")
+    p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit [s] (as firmware would set it)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
@@ -166,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int]:
     """Fill in the horizon and tail defaults from the problem."""
     ctrl = args.controller
-    net_based = ctrl in ("nh", "nh-nobounds", "cost")
+    net_based = ctrl in ("nh", "nh-nobounds", "nh-soft", "cost")
     if args.horizon is None:
         horizon = problem.horizon if ctrl == "baseline" else problem.short_horizon
     else:
@@ -314,23 +319,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 @command("robustness")
 def cmd_robustness(args: argparse.Namespace) -> int:
-    from .robustness import build_controllers, format_table, run
+    from .problem import load_problem
+    from .robustness import build_specs, format_table, run
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    allowed = ("baseline", "short", "nh", "nh-nobounds", "cost")
+    allowed = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost")
     bad = [n for n in names if n not in allowed]
     if bad or not names:
         raise NhError(f"--controllers {args.controllers!r}: choose from {', '.join(allowed)}")
     if args.starts < 1:
         raise NhError(f"--starts {args.starts}: must be a positive integer")
-    problem, ctrls = build_controllers(names, args.backend, Path(args.output))
-    if args.max_wall_time is not None:
-        for c in ctrls.values():
-            if not hasattr(c, "set_option") or c.set_option("max_wall_time", args.max_wall_time) != 0:
-                raise NhError(f"--max-wall-time {args.max_wall_time}: needs --backend c and a positive value")
-    r = run(problem, ctrls, args.starts, args.seed, args.steps, progress=not args.json)
-    for c in ctrls.values():
-        getattr(c, "close", lambda: None)()
+    if args.workers is not None and args.workers < 1:
+        raise NhError(f"--workers {args.workers}: must be a positive integer")
+    if args.max_wall_time is not None and not args.max_wall_time > 0:
+        raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
+    problem = load_problem(args.problem)
+    backends = ["c", "python"] if args.backend == "both" else [args.backend]
+    out = Path(args.output)
+    specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time)
+    records = Path(args.records) if args.records else out / "records.jsonl"
+    r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
+            workers=args.workers, progress=not args.json and sys.stderr.isatty(), records=records)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

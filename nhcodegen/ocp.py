@@ -11,7 +11,9 @@ Variants (``controller``):
 
 * ``baseline`` / ``short``: the plain OCP with horizon N or M (terminal weight P).
 * ``nh``: x~_{M+1..N} = f_s(x_M) closes the problem with the cost sum x~'Q x~ (the last
-  one weighted by P) and hard bounds x~ in X; ``nh-nobounds`` drops the bounds.
+  one weighted by P) and hard bounds x~ in X; ``nh-nobounds`` drops the bounds;
+  ``nh-soft`` replaces them by a penalty on their violation (scaled by the box's
+  half-widths), so a wrong prediction costs but never makes the problem infeasible.
 * ``cost``: f_c(x_M) = [tail state cost, tail input cost] is added to the objective.
 * ``phi_gamma``: the data-generation OCP of horizon M + tail whose stages after M use
   the box tightened by gamma (infinity-norm ball).
@@ -32,9 +34,16 @@ from .errors import NhError
 from .network import MLP
 from .problem import Problem
 
-CONTROLLERS = ("baseline", "short", "nh", "nh-nobounds", "cost", "imitation")
-OPTIMISING = ("baseline", "short", "nh", "nh-nobounds", "cost")
-NETWORK_KIND = {"nh": "state", "nh-nobounds": "state", "cost": "cost", "imitation": "imitation"}
+CONTROLLERS = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost", "imitation")
+OPTIMISING = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost")
+NETWORK_KIND = {"nh": "state", "nh-nobounds": "state", "nh-soft": "state", "cost": "cost", "imitation": "imitation"}
+NH_VARIANTS = ("nh", "nh-nobounds", "nh-soft")
+# nh-soft: weight of the penalty per unit of violation relative to the box half-width,
+# rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty (exact once rho
+# exceeds the bounds' multipliers) rounded off within eps, so IPOPT sees a C1 objective
+# (a bare max(0, v) kink makes it stall for thousands of iterations).
+SOFT_TAIL_PENALTY = 1e3
+SOFT_TAIL_EPS = 1e-2
 
 # IPOPT settings shared by both backends (the C side passes the same strings).
 DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
@@ -69,7 +78,7 @@ class OCPSpec:
             raise NhError(f"--horizon {self.horizon}: must be a positive integer")
         if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
             raise NhError(f"--tail {self.tail}: must be a non-negative integer")
-        needs_tail = self.controller in ("nh", "nh-nobounds", "cost", "phi_gamma")
+        needs_tail = self.controller in (*NH_VARIANTS, "cost", "phi_gamma")
         if needs_tail and self.tail < 1:
             raise NhError(f"--tail {self.tail}: the {self.controller} controller needs a tail of at least 1 stage")
         if not needs_tail and self.tail != 0:
@@ -126,7 +135,7 @@ class OCP:
                 for k in range(spec.horizon + 1, M + 1):
                     lbw[self.x_index[k]] = problem.x_lb + spec.gamma
                     ubw[self.x_index[k]] = problem.x_ub - spec.gamma
-        elif ctrl in ("nh", "nh-nobounds"):
+        elif ctrl in NH_VARIANTS:
             net = self.network.casadi_function("tail_net")
             tail = net(xs[M])
             self.tail_function = ca.Function("tail_states", [w], [tail])
@@ -138,6 +147,13 @@ class OCP:
                 g.append(tail)
                 lbg.append(np.tile(problem.x_lb, spec.tail))
                 ubg.append(np.tile(problem.x_ub, spec.tail))
+            elif ctrl == "nh-soft":
+                lo, hi = np.tile(problem.x_lb, spec.tail), np.tile(problem.x_ub, spec.tail)
+                finite = np.isfinite(lo) & np.isfinite(hi)
+                scale = np.where(finite, np.maximum((hi - lo) / 2, 1e-12), 1.0)
+                lo, hi = np.where(np.isfinite(lo), lo, -IPOPT_INFINITY), np.where(np.isfinite(hi), hi, IPOPT_INFINITY)
+                v = (ca.fmax(0, tail - ca.DM(hi)) + ca.fmax(0, ca.DM(lo) - tail)) / ca.DM(scale)
+                f += SOFT_TAIL_PENALTY * ca.sum1(ca.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
         elif ctrl == "cost":
             net = self.network.casadi_function("tail_cost_net")
             c = net(xs[M])

@@ -6,16 +6,90 @@ so the table shows both how often the controller stays feasible and what it appl
 when it does not. Checked in every run: every applied input lies in the input box, and
 the plant state after every successful solve lies in the state box (to the solver's
 bound tolerance).
+
+Starts are independent: they run in spawned worker processes (each builds its own
+controllers from a :class:`ControllerSpec`), and each start gives one record per
+controller. Failed solves are counted by cause (the statuses of both backends map onto
+the same causes), so the table says whether a controller fails by infeasibility, by
+the iteration or time limit, or by a numerical error.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
+from .errors import NhError
 from .simulate import BOUND_TOLERANCE, run_closed_loop
+
+STABLE_TOL = 0.05  # stabilised: final |x|_inf below this
+
+# Causes of a failed solve, and the statuses of both backends that mean each of them.
+CAUSES = ("infeasible", "iter_limit", "time_limit", "numerical", "other", "x0_out")
+_CAUSE = {
+    "ok": None, "ok_acceptable": None, "Solve_Succeeded": None, "Solved_To_Acceptable_Level": None, "Evaluated": None,
+    "infeasible": "infeasible", "Infeasible_Problem_Detected": "infeasible",
+    "max_iter": "iter_limit", "Maximum_Iterations_Exceeded": "iter_limit",
+    "max_cpu_time": "time_limit", "Maximum_CpuTime_Exceeded": "time_limit", "Maximum_WallTime_Exceeded": "time_limit",
+    "numeric_error": "numerical", "Invalid_Number_Detected": "numerical", "Invalid_Output": "numerical",
+    "x0_out_of_bounds": "x0_out", "X0_Out_Of_Bounds": "x0_out", "invalid_x0": "x0_out", "Invalid_X0": "x0_out",
+}
+CAUSE_LABEL = {"infeasible": "infeas", "iter_limit": "iters", "time_limit": "time", "numerical": "numer",
+               "other": "other", "x0_out": "x0 out"}
+
+
+def cause(status: str) -> str | None:
+    """The cause of a failed solve (None: success). Restoration failures, tiny steps,
+    diverging iterates and internal errors are 'other'."""
+    return _CAUSE.get(status, "other")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """How a worker makes one controller: a C build directory, or the Python backend."""
+
+    controller: str
+    horizon: int
+    tail: int
+    backend: str  # "c" or "python"
+    build_dir: str | None = None  # C backend
+    model: str | None = None  # network file (None: the shipped one)
+    max_wall_time: float | None = None  # per-solve wall-clock limit [s]
+
+    @property
+    def label(self) -> str:
+        return f"{self.controller} ({self.horizon}, {self.tail}) [{self.backend}]"
+
+    def make(self, problem):
+        if self.backend == "c":
+            from .bind import CController
+
+            c = CController(self.build_dir)
+            if self.max_wall_time is not None and c.set_option("max_wall_time", self.max_wall_time) != 0:
+                raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
+            return c
+        from .controllers import PythonMPC
+        from .models import controller_network
+        from .ocp import OCP, OCPSpec
+
+        network = controller_network(problem, self.controller, self.horizon, self.tail, self.model)
+        extra = {"max_wall_time": self.max_wall_time} if self.max_wall_time is not None else None
+        return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra))
+
+
+def default_horizons(problem, controller: str) -> tuple[int, int]:
+    """The problem's own horizons: N for the baseline, M for the rest (tail N - M)."""
+    N, M = problem.horizon, problem.short_horizon
+    if controller == "baseline":
+        return N, 0
+    if controller == "short":
+        return M, 0
+    return M, N - M
 
 
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
@@ -25,74 +99,160 @@ def initial_states(problem, starts: int, seed: int) -> np.ndarray:
     return rng.uniform(lo, hi, size=(starts, problem.nx))
 
 
-def run(problem, controllers: dict[str, Any], starts: int = 100, seed: int = 0, steps: int | None = None,
-        progress: bool = False) -> dict[str, Any]:
+def run_start(problem, controller, x0: np.ndarray, steps: int) -> dict[str, Any]:
+    """One closed loop from x0 (continuing past failures); its record."""
+    r = run_closed_loop(problem, controller, steps=steps, x_init=x0, stop_on_failure=False)
+    causes = [cause(s) for s in r.statuses]
+    ok = np.array([c is None for c in causes])
+    after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
+    counts = {c: int(sum(k == c for k in causes)) for c in CAUSES}
+    final = float(np.abs(r.states[-1]).max())
+    return {"x0": x0.tolist(), "failures": int((~ok).sum()), "feasible": bool(ok.all()),
+            "failures_by_cause": counts, "first_failure_step": int(np.argmin(ok)) if not ok.all() else None,
+            "first_failure_cause": causes[int(np.argmin(ok))] if not ok.all() else None,
+            "max_input_violation": float(r.input_violation.max(initial=0.0)),
+            "max_state_violation_after_success": float(after_success.max(initial=0.0)),
+            "final_state_norm": final, "stabilised": bool(final < STABLE_TOL), "cost": r.cost,
+            "max_solve_ms": float(r.solve_time.max(initial=0.0) * 1e3),
+            "max_failed_solve_ms": float(r.solve_time[~ok].max(initial=0.0) * 1e3),
+            "max_iterations_success": int(r.iterations[ok].max(initial=0)),
+            "max_iterations_failed": int(r.iterations[~ok].max(initial=0)),
+            "iterations_success_p99": float(np.percentile(r.iterations[ok], 99)) if ok.any() else 0.0}
+
+
+_W: dict[str, Any] = {}
+
+
+def _init(problem_spec: str, specs: Sequence[ControllerSpec], x0s: np.ndarray, steps: int, queue) -> None:
+    from .problem import load_problem
+
+    problem = load_problem(problem_spec)
+    _W.update(problem=problem, controllers=[s.make(problem) for s in specs], x0s=x0s, steps=steps, queue=queue)
+
+
+def _run_job(i: int) -> list[dict[str, Any]]:
+    out = []
+    for ctrl in _W["controllers"]:
+        out.append({"start": i, **run_start(_W["problem"], ctrl, _W["x0s"][i], _W["steps"])})
+        if _W["queue"] is not None:
+            _W["queue"].put(1)
+    return out
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    costs = [r["cost"] for r in runs]
+    return {
+        "runs": len(runs),
+        "feasible_rate": float(np.mean([r["feasible"] for r in runs])),
+        "stabilised_rate": float(np.mean([r["stabilised"] for r in runs])),
+        "median_cost": float(np.median(costs)),
+        "failed_solves": {c: sum(r["failures_by_cause"][c] for r in runs) for c in CAUSES},
+        "starts_failing_by_cause": {c: sum(r["failures_by_cause"][c] > 0 for r in runs) for c in CAUSES},
+        "max_input_violation": max(r["max_input_violation"] for r in runs),
+        "max_state_violation_after_success": max(r["max_state_violation_after_success"] for r in runs),
+        "inputs_always_in_bounds": all(r["max_input_violation"] <= BOUND_TOLERANCE for r in runs),
+        "states_in_bounds_after_success": all(r["max_state_violation_after_success"] <= BOUND_TOLERANCE for r in runs),
+        "max_solve_ms": max(r["max_solve_ms"] for r in runs),
+        "max_failed_solve_ms": max(r["max_failed_solve_ms"] for r in runs),
+        "max_iterations_success": max(r["max_iterations_success"] for r in runs),
+        "max_iterations_failed": max(r["max_iterations_failed"] for r in runs),
+        "stabilised_starts": [r["start"] for r in runs if r["stabilised"]],
+    }
+
+
+def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendulum", starts: int = 100, seed: int = 0,
+        steps: int | None = None, workers: int | None = None, progress: bool = False,
+        records: str | Path | None = None) -> dict[str, Any]:
+    """Every controller from every start; ``records``: JSON lines file, one line per (start, controller)."""
+    from .parallel import map_with_progress
+
     x0s = initial_states(problem, starts, seed)
     steps = problem.steps if steps is None else steps
-    per: dict[str, list[dict[str, Any]]] = {name: [] for name in controllers}
+    names = list(specs)
+    workers = max(1, min(starts, workers or os.cpu_count() or 1))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=starts * len(controllers), desc="robustness", unit="run")
-    for i, x0 in enumerate(x0s):
-        for name, ctrl in controllers.items():
-            r = run_closed_loop(problem, ctrl, steps=steps, x_init=x0, stop_on_failure=False)
-            ok = np.array([s in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "ok", "ok_acceptable", "Evaluated")
-                           for s in r.statuses])
-            after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
-            per[name].append({"start": i, "x0": x0.tolist(), "failures": int((~ok).sum()), "feasible": bool(ok.all()),
-                              "first_failure_step": int(np.argmin(ok)) if not ok.all() else None,
-                              "max_input_violation": float(r.input_violation.max(initial=0.0)),
-                              "max_state_violation_after_success": float(after_success.max(initial=0.0)),
-                              "final_state_norm": float(np.abs(r.states[-1]).max()), "cost": r.cost,
-                              "max_solve_ms": float(r.solve_time.max(initial=0.0) * 1e3)})
-            if bar:
-                bar.update()
-    if bar:
-        bar.close()
-    table = {}
-    for name, runs in per.items():
-        table[name] = {
-            "runs": len(runs),
-            "feasible_rate": float(np.mean([r["feasible"] for r in runs])),
-            "stabilised_rate": float(np.mean([r["final_state_norm"] < 0.05 for r in runs])),
-            "max_input_violation": max(r["max_input_violation"] for r in runs),
-            "max_state_violation_after_success": max(r["max_state_violation_after_success"] for r in runs),
-            "inputs_always_in_bounds": all(r["max_input_violation"] <= BOUND_TOLERANCE for r in runs),
-            "states_in_bounds_after_success": all(r["max_state_violation_after_success"] <= BOUND_TOLERANCE for r in runs),
-            "max_solve_ms": max(r["max_solve_ms"] for r in runs),
-        }
-    return {"starts": starts, "seed": seed, "steps": steps, "bound_tolerance": BOUND_TOLERANCE, "table": table, "runs": per}
+        bar = tqdm(total=starts * len(names), desc="robustness", unit="run")
+    try:
+        results = map_with_progress(_run_job, range(starts), workers=workers, initializer=_init,
+                                    initargs=(problem_spec, [specs[n] for n in names], x0s, steps),
+                                    on_message=bar.update if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    per = {name: [res[j] for res in results] for j, name in enumerate(names)}
+    if records is not None:
+        from .files import write_text_atomic
+
+        Path(records).parent.mkdir(parents=True, exist_ok=True)
+        lines = [json.dumps({"controller": n, **dataclasses.asdict(specs[n]), **r}, sort_keys=True)
+                 for n in names for r in per[n]]
+        write_text_atomic(Path(records), "\n".join(lines) + "\n")
+    table = {name: summarise(runs) for name, runs in per.items()}
+    return {"problem": problem.name, "starts": starts, "seed": seed, "steps": steps, "workers": workers,
+            "bound_tolerance": BOUND_TOLERANCE, "stable_tol": STABLE_TOL, "table": table,
+            "agreement": backend_agreement(specs, table), "records": None if records is None else str(records), "runs": per}
+
+
+def backend_agreement(specs: dict[str, ControllerSpec], table: dict[str, Any]) -> dict[str, Any]:
+    """For each controller run on both backends: do they stabilise the same starts?"""
+    out = {}
+    by_key: dict[tuple, dict[str, str]] = {}
+    for name, s in specs.items():
+        by_key.setdefault((s.controller, s.horizon, s.tail, s.model), {})[s.backend] = name
+    for (ctrl, h, t, _), names in by_key.items():
+        if {"c", "python"} <= set(names):
+            c = set(table[names["c"]]["stabilised_starts"])
+            p = set(table[names["python"]]["stabilised_starts"])
+            out[f"{ctrl} ({h}, {t})"] = {"same_stabilised_set": c == p, "only_c": sorted(c - p), "only_python": sorted(p - c)}
+    return out
 
 
 def format_table(r: dict[str, Any]) -> str:
-    lines = [f"{r['starts']} random initial states (seed {r['seed']}), {r['steps']} steps each",
-             f"{'controller':<22}{'feasible':>10}{'stabilised':>12}{'max |u| viol':>14}{'max x viol*':>13}{'max ms':>9}  bounds held"]
+    causes = "".join(f"{CAUSE_LABEL[c]:>7}" for c in CAUSES)
+    lines = [f"{r['problem']}: {r['starts']} random initial states (seed {r['seed']}), {r['steps']} steps each, "
+             f"{r['workers']} worker(s)",
+             f"{'controller':<28}{'feasible':>9}{'stabilised':>11}{'median J':>10}  failed solves by cause:{causes}"
+             f"{'max ms':>8}{'fail ms':>8}{'it ok':>6}  bounds held"]
     for name, t in r["table"].items():
         held = t["inputs_always_in_bounds"] and t["states_in_bounds_after_success"]
-        lines.append(f"{name:<22}{100 * t['feasible_rate']:>9.0f}%{100 * t['stabilised_rate']:>11.0f}%"
-                     f"{t['max_input_violation']:>14.2e}{t['max_state_violation_after_success']:>13.2e}{t['max_solve_ms']:>9.1f}  {held}")
-    lines.append(f"* plant state after a successful solve; tolerance {r['bound_tolerance']:g}. "
-                 "Stabilised: final |x|_inf < 0.05.")
+        counts = "".join(f"{t['failed_solves'][c]:>7d}" for c in CAUSES)
+        lines.append(f"{name:<28}{100 * t['feasible_rate']:>8.0f}%{100 * t['stabilised_rate']:>10.0f}%"
+                     f"{t['median_cost']:>10.4g}  {'':23}{counts}{t['max_solve_ms']:>8.1f}"
+                     f"{t['max_failed_solve_ms']:>8.1f}{t['max_iterations_success']:>6d}  {held}")
+    for name, a in r["agreement"].items():
+        lines.append(f"{name}: Python and C stabilise {'the same starts' if a['same_stabilised_set'] else 'different starts'}"
+                     + ("" if a["same_stabilised_set"] else f" (only C: {a['only_c']}, only Python: {a['only_python']})"))
+    lines.append(f"feasible: no failed solve in the run; stabilised: final |x|_inf < {r['stable_tol']:g}; "
+                 f"J summed over all steps. Bounds held: inputs in the box always, the plant state after a "
+                 f"successful solve in the state box (tolerance {r['bound_tolerance']:g}). "
+                 "Failed solves are counted over all starts; 'it ok' is the most iterations of a successful solve.")
+    if r.get("records"):
+        lines.append(f"per-start records: {r['records']}")
     return "\n".join(lines)
 
 
-def build_controllers(names: list[str], backend: str, out_dir: Path):
-    from .bind import CController
+def build_specs(problem, problem_spec: str, names: list[str], backends: list[str], out_dir: Path,
+                model: str | None = None, max_wall_time: float | None = None) -> dict[str, ControllerSpec]:
+    """A spec per (controller, backend), with the problem's horizons; C controllers are built here."""
+    from .bind import compile_module
     from .build import build
-    from .controllers import make_python_controller
     from .codegen import BuildSettings
-    from .problem import load_problem
+    from .ocp import NETWORK_KIND
 
-    problem = load_problem("pendulum")
-    horizons = {"baseline": (30, 0), "short": (8, 0), "nh": (8, 22), "nh-nobounds": (8, 22), "cost": (8, 22)}
-    ctrls = {}
+    specs = {}
     for name in names:
-        h, t = horizons[name]
-        if backend == "c":
-            build(BuildSettings(name, h, t, "pendulum", None), out_dir / f"{name}_{h}_{t}")
-            ctrls[f"{name} [c]"] = CController(out_dir / f"{name}_{h}_{t}")
-        else:
-            ctrls[f"{name} [python]"] = make_python_controller(problem, name, h, t, None)[0]
-    return problem, ctrls
+        h, t = default_horizons(problem, name)
+        net = model if NETWORK_KIND.get(name) == "state" else None
+        for backend in backends:
+            build_dir = None
+            if backend == "c":
+                build_dir = out_dir / f"{problem.name}_{name}_{h}_{t}"
+                build(BuildSettings(name, h, t, problem_spec, net), build_dir)
+                compile_module(build_dir)  # once here, not in every worker
+                build_dir = str(build_dir)
+            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time)
+            specs[s.label] = s
+    return specs

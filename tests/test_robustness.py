@@ -1,24 +1,73 @@
+import json
+
 import numpy as np
+import pytest
 
 from nhcodegen import robustness
-from nhcodegen.bind import CController
-from nhcodegen.controllers import PythonMPC
-from nhcodegen.ocp import OCP, OCPSpec
+from nhcodegen.problem import load_problem
+from nhcodegen.robustness import ControllerSpec
+
+SEED = 0  # the initial states of every test here: initial_states(problem, n, SEED)
 
 
-def test_random_starts_keep_bounds(nh_build, pendulum):
-    with CController(nh_build) as c:
-        c.set_option("max_iter", 200)  # infeasible starts: bounded work per solve
-        r = robustness.run(pendulum, {"nh [c]": c, "short [python]": PythonMPC(OCP(pendulum, OCPSpec("short", 8)))},
-                           starts=3, seed=1, steps=40)
-    assert set(r["table"]) == {"nh [c]", "short [python]"}
-    for name, t in r["table"].items():
-        assert t["runs"] == 3 and 0 <= t["feasible_rate"] <= 1
-        assert t["inputs_always_in_bounds"], name
-        assert t["states_in_bounds_after_success"], name
-        assert t["feasible_rate"] == np.mean([run["feasible"] for run in r["runs"][name]])
-    x0 = np.array([run["x0"] for run in r["runs"]["nh [c]"]])
-    lo = pendulum.sample_center - pendulum.sample_halfwidth
-    assert (x0 >= lo).all() and (x0 <= pendulum.sample_center + pendulum.sample_halfwidth).all()
-    np.testing.assert_array_equal(x0, robustness.initial_states(pendulum, 3, 1))  # seeded
-    assert "bounds held" in robustness.format_table(r)
+def test_statuses_of_both_backends_map_to_the_same_causes():
+    pairs = [("ok", "Solve_Succeeded", None), ("ok_acceptable", "Solved_To_Acceptable_Level", None),
+             ("infeasible", "Infeasible_Problem_Detected", "infeasible"),
+             ("max_iter", "Maximum_Iterations_Exceeded", "iter_limit"),
+             ("max_cpu_time", "Maximum_WallTime_Exceeded", "time_limit"),
+             ("numeric_error", "Invalid_Number_Detected", "numerical"),
+             ("solver_failed", "Restoration_Failed", "other"),
+             ("x0_out_of_bounds", "X0_Out_Of_Bounds", "x0_out")]
+    for c_status, py_status, cause in pairs:
+        assert robustness.cause(c_status) == robustness.cause(py_status) == cause, (c_status, py_status)
+
+
+def test_horizons_are_the_problems_own():
+    tp = load_problem("examples/models/torque_pendulum.py")
+    assert robustness.default_horizons(tp, "baseline") == (60, 0)
+    assert robustness.default_horizons(tp, "short") == (15, 0)
+    assert robustness.default_horizons(tp, "nh") == (15, 45)
+    assert robustness.default_horizons(load_problem("pendulum"), "nh-soft") == (8, 22)
+
+
+def test_records_and_table_of_c_controllers(nh_build, pendulum, tmp_path):
+    from nhcodegen.build import build
+    from nhcodegen.codegen import BuildSettings
+
+    base = tmp_path / "baseline"
+    build(BuildSettings("baseline", 30, 0, "pendulum", None), base)
+    specs = {"nh": ControllerSpec("nh", 8, 22, "c", str(nh_build)), "baseline": ControllerSpec("baseline", 30, 0, "c", str(base))}
+    records = tmp_path / "records.jsonl"
+    print(f"seed {SEED}")
+    r = robustness.run(pendulum, specs, starts=3, seed=SEED, workers=2, records=records)
+    lines = [json.loads(line) for line in records.read_text().splitlines()]
+    assert len(lines) == 6 and {(d["controller"], d["start"]) for d in lines} == {(n, i) for n in specs for i in range(3)}
+    for name, runs in r["runs"].items():
+        t = r["table"][name]
+        assert [run["start"] for run in runs] == [0, 1, 2]
+        for run in runs:
+            assert run["stabilised"] == (run["final_state_norm"] < robustness.STABLE_TOL)
+            assert sum(run["failures_by_cause"].values()) == run["failures"]
+            assert run["feasible"] == (run["failures"] == 0) == (run["first_failure_cause"] is None)
+        assert t["median_cost"] == pytest.approx(np.median([run["cost"] for run in runs]))
+        assert t["stabilised_rate"] == np.mean([run["stabilised"] for run in runs])
+        assert t["failed_solves"] == {c: sum(run["failures_by_cause"][c] for run in runs) for c in robustness.CAUSES}
+        assert t["inputs_always_in_bounds"] and t["states_in_bounds_after_success"], name
+    # the N = 30 baseline swings the pole up from each of these starts
+    assert r["table"]["baseline"]["stabilised_starts"] == [0, 1, 2]
+    np.testing.assert_array_equal([run["x0"] for run in r["runs"]["nh"]], robustness.initial_states(pendulum, 3, SEED))
+    text = robustness.format_table(r)
+    assert f"(seed {SEED})" in text and "median J" in text and str(records) in text
+
+
+def test_python_and_c_agree_start_by_start(pendulum, tmp_path):
+    specs = robustness.build_specs(pendulum, "pendulum", ["short"], ["c", "python"], tmp_path)
+    assert sorted(specs) == ["short (8, 0) [c]", "short (8, 0) [python]"]
+    print(f"seed {SEED}")
+    r = robustness.run(pendulum, specs, starts=2, seed=SEED, steps=30, workers=1)
+    c, py = (r["runs"][f"short (8, 0) [{b}]"] for b in ("c", "python"))
+    for a, b in zip(c, py):
+        assert a["failures"] == b["failures"] and a["stabilised"] == b["stabilised"]
+        if a["feasible"]:
+            assert a["cost"] == pytest.approx(b["cost"], rel=1e-5)
+    assert r["agreement"]["short (8, 0)"]["same_stabilised_set"]
