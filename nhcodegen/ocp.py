@@ -46,9 +46,13 @@ SOFT_TAIL_PENALTY = 1e3
 SOFT_TAIL_EPS = 1e-2
 
 # IPOPT settings shared by both backends (the C side passes the same strings).
+# max_iter bounds the work of a failed solve: with IPOPT's 3000 a solve that never
+# converges ran for 7-10 s (C backend). Successful solves of 100 random closed loops
+# (pendulum, docs/robustness.md) need a median of 3 iterations and 99.9 % need at most
+# 100; one that needs more is, in those runs, almost always on its way to failing anyway.
 DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
     "tol": 1e-8,
-    "max_iter": 3000,
+    "max_iter": 100,
 }
 
 
