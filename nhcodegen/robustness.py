@@ -187,7 +187,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
         from .files import write_text_atomic
 
         Path(records).parent.mkdir(parents=True, exist_ok=True)
-        lines = [json.dumps({"controller": n, **dataclasses.asdict(specs[n]), **r}, sort_keys=True)
+        lines = [json.dumps({"label": n, **dataclasses.asdict(specs[n]), **r}, sort_keys=True)
                  for n in names for r in per[n]]
         write_text_atomic(Path(records), "\n".join(lines) + "\n")
     table = {name: summarise(runs) for name, runs in per.items()}

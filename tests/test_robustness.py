@@ -41,7 +41,7 @@ def test_records_and_table_of_c_controllers(nh_build, pendulum, tmp_path):
     print(f"seed {SEED}")
     r = robustness.run(pendulum, specs, starts=3, seed=SEED, workers=2, records=records)
     lines = [json.loads(line) for line in records.read_text().splitlines()]
-    assert len(lines) == 6 and {(d["controller"], d["start"]) for d in lines} == {(n, i) for n in specs for i in range(3)}
+    assert len(lines) == 6 and {(d["label"], d["start"]) for d in lines} == {(n, i) for n in specs for i in range(3)}
     for name, runs in r["runs"].items():
         t = r["table"][name]
         assert [run["start"] for run in runs] == [0, 1, 2]
