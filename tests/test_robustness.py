@@ -71,3 +71,23 @@ def test_python_and_c_agree_start_by_start(pendulum, tmp_path):
         if a["feasible"]:
             assert a["cost"] == pytest.approx(b["cost"], rel=1e-5)
     assert r["agreement"]["short (8, 0)"]["same_stabilised_set"]
+
+
+def test_soft_tail_bounds_penalise_only_the_violation(pendulum):
+    import casadi as ca
+
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, SOFT_TAIL_EPS, SOFT_TAIL_PENALTY, OCPSpec
+
+    net = controller_network(pendulum, "nh", 8, 22, None)
+    soft, free = (OCP(pendulum, OCPSpec(c, 8, 22), net) for c in ("nh-soft", "nh-nobounds"))
+    assert soft.n_g == free.n_g == 4 * 9  # no tail constraint that could make the problem infeasible
+    f_soft, f_free = (ca.Function("f", [o.w, o.p], [o.f]) for o in (soft, free))
+    half = (pendulum.x_ub - pendulum.x_lb) / 2
+    for x in (pendulum.x_init, np.array([1.99, 3.14, 10.0, 0.0])):  # the second drives the tail off the rail
+        w = soft.initial_guess(x)
+        tail = soft.states(w)[9:]
+        v = (np.maximum(0, tail - pendulum.x_ub) + np.maximum(0, pendulum.x_lb - tail)) / half
+        expected = SOFT_TAIL_PENALTY * np.sum(np.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
+        assert float(f_soft(w, x)) - float(f_free(w, x)) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+    assert expected > 0  # the second state's predicted tail does leave the box
