@@ -54,7 +54,7 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     problem = as_problem(settings.problem)
     if settings.controller == "imitation":
-        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, cost, baseline or short")
+        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, nh-soft, cost, baseline or short")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
     if network is not None:
         check_network_problem(network.metadata, problem, f"--model {settings.model}")
