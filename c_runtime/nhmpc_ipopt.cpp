@@ -176,6 +176,7 @@ struct nhmpc_ipopt {
     bool own_kkt_solver = false;
     double cold_mu = 0.1;  // IPOPT's mu_init for solves from scratch (its default)
     double warm_mu = 0.0;  // mu_init for solves from the last duals; 0: the same as cold
+    int max_iter = 3000;   // IPOPT's max_iter as last set (its default until then)
     // the same NLP without its last rows (the tail bounds), solved first when lazy (see nhmpc.h)
     nhmpc_ipopt *relaxed = nullptr;
     bool lazy = false, rows_needed = false;
@@ -259,6 +260,7 @@ int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
     if (s->relaxed != nullptr && !nhmpc_ipopt_set_int(s->relaxed, name, value)) return 0;
     try {
         if (!s->app->Options()->SetIntegerValue(name, value)) return 0;
+        if (std::strcmp(name, "max_iter") == 0) s->max_iter = value;
         // the console journal reads print_level only in Initialize
         if (std::strcmp(name, "print_level") == 0) return s->app->Initialize("") == Ipopt::Solve_Succeeded ? 1 : 0;
         return 1;
@@ -316,6 +318,15 @@ int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
 }  // extern "C"
 
 namespace {
+
+// IPOPT's max_iter for the next solve only (nhmpc_ipopt::max_iter keeps the user's value)
+bool set_iteration_cap(nhmpc_ipopt *s, int cap) {
+    try {
+        return s->app->Options()->SetIntegerValue("max_iter", cap);
+    } catch (...) {
+        return false;
+    }
+}
 
 int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals, double *objective,
                int *iterations) {
@@ -423,8 +434,11 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
             return Ipopt::Insufficient_Memory;
         }
     }
-    // the time limits hold for the two solves together: the second gets what the first left
+    // the time and iteration limits hold for the two solves together: the second gets what the
+    // first left
     CallbackTNLP &full = *s->tnlp;
+    const bool cut_iterations = tried_relaxed && relaxed_iterations > 0;
+    if (cut_iterations && !set_iteration_cap(s, std::max(0, s->max_iter - relaxed_iterations))) return Ipopt::Internal_Error;
     const double cpu_limit = full.cpu_limit, wall_limit = full.wall_limit;
     if (tried_relaxed) {
         const CallbackTNLP &first = *s->relaxed->tnlp;
@@ -436,6 +450,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     const int status = solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations);
     full.cpu_limit = cpu_limit;
     full.wall_limit = wall_limit;
+    if (cut_iterations) set_iteration_cap(s, s->max_iter);
     *iterations += relaxed_iterations;
     s->tnlp->callback_seconds += relaxed_callbacks;
     if (solved(status)) {  // keep the rows while any of their multipliers matters

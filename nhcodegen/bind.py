@@ -178,9 +178,11 @@ class CController:
         self.name, self.horizon, self.tail = ocp["controller"], ocp["horizon"], ocp["tail"]
         self.nx, self.nu = self.lib.NHMPC_NX, self.lib.NHMPC_NU
         # the library's own dimensions against what the manifest claims it is
-        if (self.lib.NHMPC_M, self.lib.NHMPC_TAIL) != (self.horizon, self.tail):
-            raise NhError(f"--build {self.build_dir}: the library is a controller with horizon {self.lib.NHMPC_M} and tail "
-                          f"{self.lib.NHMPC_TAIL}, the manifest says {self.horizon} and {self.tail}; rebuild with nhcodegen build --force")
+        lib_dims = (self.lib.NHMPC_M, self.lib.NHMPC_NW, self.lib.NHMPC_NG)
+        man_dims = (self.horizon, ocp.get("n_w"), ocp.get("n_g"))
+        if lib_dims != man_dims:
+            raise NhError(f"--build {self.build_dir}: the library has (horizon, variables, constraints) = {lib_dims}, "
+                          f"the manifest says {man_dims}; rebuild with nhcodegen build --force")
         handle = self.ffi.new("nhmpc_solver **")
         status = self.lib.nhmpc_init(handle)
         if status != 0:

@@ -202,7 +202,7 @@ def _file_entry(name):
     (_edit_manifest(_drop("input_hash")), "no valid 'input_hash'"),
     (_edit_manifest(_file_entry("../nhmpc.c")), "invalid file name"),
     (_edit_manifest(_set_ocp("kkt_solver", "ma57")), "unknown KKT solver 'ma57'"),
-    (_edit_manifest(_set_ocp("horizon", 30)), "the manifest says 30 and 0"),
+    (_edit_manifest(_set_ocp("horizon", 30)), "the manifest says (30, 44, 36)"),
 ], ids=["empty library", "missing header", "edited source", "manifest is a list", "no input hash",
         "path in a file name", "bogus kkt solver", "horizon of another controller"])
 def test_a_build_that_is_not_what_its_manifest_says_is_refused(short_build, tmp_path, mutate, fragment):

@@ -30,7 +30,7 @@ def test_infeasible_state_without_limit_is_reported_honestly(nh_build):
         u, info = c(INFEASIBLE)
     # IPOPT needs about as many iterations to prove infeasibility as the default cap allows
     assert info.status in ("infeasible", "max_iter") and not info.success and info.iterations > 20
-    if info.status == "max_iter":
+    if info.status == "max_iter":  # the cap holds for the whole solve (lazy tail bounds: both IPOPT runs)
         assert info.iterations == DEFAULT_IPOPT_OPTIONS["max_iter"]
     assert np.isfinite(u).all() and abs(u[0]) <= 80
 
