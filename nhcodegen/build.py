@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import codegen, targets
+from . import codegen, targets, variants
 from .errors import NhError
 from .models import controller_network
 from .network import MLP
@@ -53,8 +53,9 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
 
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     problem = as_problem(settings.problem)
-    if settings.controller == "imitation":
-        raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, nh-soft, cost, baseline or short")
+    if not variants.get(settings.controller).optimising:
+        raise NhError(f"--controller {settings.controller}: has no optimisation to generate; choose one of "
+                      f"{', '.join(variants.OPTIMISING)}")
     network = controller_network(problem, settings.controller, settings.horizon, settings.tail, settings.model)
     if network is not None:
         check_network_problem(network.metadata, problem, f"--model {settings.model}")

@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"nhcodegen {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    from .ocp import CONTROLLERS
+    from .variants import CONTROLLERS, OPTIMISING
 
     p = sub.add_parser("simulate", help="run a closed loop and report cost, feasibility and timing", formatter_class=fmt)
     _add_problem(p)
@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="generate the C controller and build libnhmpc.a with CMake", formatter_class=fmt)
     _add_problem(p)
-    p.add_argument("--controller", default="nh", choices=("nh", "nh-nobounds", "nh-soft", "cost", "baseline", "short"), help="controller variant")
+    p.add_argument("--controller", default="nh", choices=OPTIMISING, help="controller variant")
     p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's M; N for baseline)")
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
@@ -202,14 +202,16 @@ def main(argv: list[str] | None = None) -> int:
 # ---------------------------------------------------------------------------- commands
 def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int]:
     """Fill in the horizon and tail defaults from the problem."""
+    from .variants import get
+
     ctrl = args.controller
-    net_based = ctrl in ("nh", "nh-nobounds", "nh-soft", "cost")
+    variant = get(ctrl)
     if args.horizon is None:
-        horizon = problem.horizon if ctrl == "baseline" else problem.short_horizon
+        horizon = problem.horizon if variant.full_horizon else problem.short_horizon
     else:
         horizon = args.horizon
     if args.tail is None:
-        tail = problem.horizon - horizon if net_based else 0
+        tail = problem.horizon - horizon if variant.needs_tail else 0
     else:
         tail = args.tail
     if horizon < 1:
@@ -387,7 +389,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     from .robustness import build_specs, format_table, run
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    allowed = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost")
+    from .variants import OPTIMISING as allowed
+
     bad = [n for n in names if n not in allowed]
     if bad or not names:
         raise NhError(f"--controllers {args.controllers!r}: choose from {', '.join(allowed)}")

@@ -46,7 +46,7 @@ def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
     if ocp.kkt_elimination_order().size == 0:
         return False, "some variables have equal bounds (IPOPT removes them; the stage-wise pivot order does not apply)"
     p = ocp.problem
-    terminal = p.P if ocp.spec.controller in ("baseline", "short", "phi_gamma") else p.Q
+    terminal = p.P if ocp.spec.variant.terminal_weight == "P" else p.Q
     for name, weight, lb, ub, names in (("Q", p.Q, p.x_lb, p.x_ub, p.state_names),
                                         ("terminal weight", terminal, p.x_lb, p.x_ub, p.state_names),
                                         ("R", p.R, p.u_lb, p.u_ub, p.input_names)):

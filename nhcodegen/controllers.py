@@ -140,7 +140,9 @@ def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: s
         from .problem import check_network_problem
 
         check_network_problem(network.metadata, problem, f"--model {model}")
-    if ctrl == "imitation":
+    from .variants import get
+
+    if not get(ctrl).optimising:
         return ImitationController(problem, network), network
     return PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), network), warm_start=warm_start), network
 

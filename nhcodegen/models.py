@@ -19,7 +19,7 @@ SHIPPED = {("pendulum", "state", 8, 22): "pendulum_state_8_22.npz",
 def controller_network(problem, controller: str, horizon: int, tail: int, model: str | None):
     """The network a controller needs (None for baseline/short): ``model`` or the shipped one."""
     from .network import load_network
-    from .ocp import NETWORK_KIND
+    from .variants import NETWORK_KIND
 
     kind = NETWORK_KIND.get(controller)
     if kind is None:
@@ -28,9 +28,11 @@ def controller_network(problem, controller: str, horizon: int, tail: int, model:
 
 
 def default_model(problem, kind: str, horizon: int, tail: int) -> Path:
-    # the imitation network maps x_0 -> u_0: it has no horizon of its own
-    key = (problem.name, kind, 8, 22) if kind == "imitation" else (problem.name, kind, horizon, tail)
-    name = SHIPPED.get(key)
+    # the imitation network maps x_0 -> u_0: it has no horizon of its own (any shipped one of the problem)
+    if kind == "imitation":
+        name = next((f for (prob, k, _, _), f in SHIPPED.items() if prob == problem.name and k == kind), None)
+    else:
+        name = SHIPPED.get((problem.name, kind, horizon, tail))
     path = Path(str(resources.files("nhcodegen.data").joinpath(name))) if name else None
     if path is None or not path.is_file():
         raise NhError(f"no shipped {kind} network for problem {problem.name!r} with horizon {horizon}, tail {tail}: "

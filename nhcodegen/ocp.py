@@ -7,11 +7,11 @@ Decision vector (interleaved, which keeps the KKT matrix banded)::
 Constraints ``g = [x_0 - x_init, x_{k+1} - F(x_k, u_k) (k < M), tail bounds]``; the
 initial state is the parameter ``p = x_init``, so one NLP serves every solve.
 
-Variants (``controller``):
+Variants (``controller``; the table is :mod:`nhcodegen.variants`, and the terms below are
+composed from its properties, never from a variant's name). Costs weigh deviations from the
+problem's reference (x - x_ref, u - u_ref; zero by default).
 
 * ``baseline`` / ``short``: the plain OCP with horizon N or M (terminal weight P).
-Costs weigh deviations from the problem's reference (x - x_ref, u - u_ref; zero by default).
-
 * ``nh``: x~_{M+1..N} = f_s(x_M) closes the problem with the cost sum x~'Q x~ (the last
   one weighted by P) and hard bounds x~ in X; ``nh-nobounds`` drops the bounds;
   ``nh-soft`` replaces them by a penalty on their violation (scaled by the box's
@@ -32,14 +32,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from . import variants
 from .errors import NhError
 from .network import MLP
 from .problem import Problem
-
-CONTROLLERS = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost", "imitation")
-OPTIMISING = ("baseline", "short", "nh", "nh-nobounds", "nh-soft", "cost")
-NETWORK_KIND = {"nh": "state", "nh-nobounds": "state", "nh-soft": "state", "cost": "cost", "imitation": "imitation"}
-NH_VARIANTS = ("nh", "nh-nobounds", "nh-soft")
+from .variants import CONTROLLERS, NETWORK_KIND, OPTIMISING  # noqa: F401  (re-exported)
 # nh-soft: weight of the penalty per unit of violation relative to the box half-width,
 # rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty (exact once rho
 # exceeds the bounds' multipliers) rounded off within eps, so IPOPT sees a C1 objective
@@ -82,13 +79,14 @@ class OCPSpec:
     gamma: float = 0.0  # tightening of the tail stages (phi_gamma only)
 
     def __post_init__(self) -> None:
-        if self.controller not in (*OPTIMISING, "phi_gamma"):
+        variant = variants.BY_NAME.get(self.controller)
+        if variant is None or not variant.optimising:
             raise NhError(f"controller {self.controller!r}: not an optimisation-based controller; choose one of {', '.join(OPTIMISING)}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
             raise NhError(f"--horizon {self.horizon}: must be a positive integer")
         if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
             raise NhError(f"--tail {self.tail}: must be a non-negative integer")
-        needs_tail = self.controller in (*NH_VARIANTS, "cost", "phi_gamma")
+        needs_tail = variant.needs_tail
         if needs_tail and self.tail < 1:
             raise NhError(f"--tail {self.tail}: the {self.controller} controller needs a tail of at least 1 stage")
         if not needs_tail and self.tail != 0:
@@ -100,6 +98,10 @@ class OCPSpec:
     def total_horizon(self) -> int:
         return self.horizon + self.tail
 
+    @property
+    def variant(self) -> variants.Variant:
+        return variants.get(self.controller)
+
 
 class OCP:
     """The NLP of one controller, built once; solves differ only in ``p`` and the start."""
@@ -108,8 +110,9 @@ class OCP:
                  ipopt_options: dict[str, Any] | None = None):
         self.problem, self.spec, self.network = problem, spec, network
         self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
+        variant = spec.variant
         nx, nu, M = problem.nx, problem.nu, spec.horizon
-        if spec.controller == "phi_gamma":
+        if variant.tail == variants.TAIL_TIGHTENED:  # the tail stages are real ones
             M = spec.total_horizon
         self.nx, self.nu, self.M = nx, nu, M
         self._check_network()
@@ -144,49 +147,27 @@ class OCP:
         self.tail_function: ca.Function | None = None
         # the network's terms through its output y = net(x_M): the objective adds cost(y),
         # g adds y itself if the tail is bounded (split_functions)
-        self._stage_nlp = (f, ca.vertcat(*g))
         self._net_cost: ca.Function | None = None
         self._net_rows = False
-        ctrl = spec.controller
-        if ctrl in ("baseline", "short", "phi_gamma"):
-            f += ca.bilin(P, dxs[M], dxs[M])
-            if ctrl == "phi_gamma":
-                for k in range(spec.horizon + 1, M + 1):
-                    lbw[self.x_index[k]] = problem.x_lb + spec.gamma
-                    ubw[self.x_index[k]] = problem.x_ub - spec.gamma
-        elif ctrl in NH_VARIANTS:
-            net = self.network.casadi_function("tail_net")
-            tail = net(xs[M])
+        f += ca.bilin(P if variant.terminal_weight == "P" else Q, dxs[M], dxs[M])
+        self._stage_nlp = (f, ca.vertcat(*g))
+        if variant.tail == variants.TAIL_TIGHTENED:
+            for k in range(spec.horizon + 1, M + 1):
+                lbw[self.x_index[k]] = problem.x_lb + spec.gamma
+                ubw[self.x_index[k]] = problem.x_ub - spec.gamma
+        if variant.tail == variants.TAIL_STATES:
+            tail = self.network.casadi_function("tail_net")(xs[M])
             self.tail_function = ca.Function("tail_states", [w], [tail])
-            f += ca.bilin(Q, dxs[M], dxs[M])
-            self._stage_nlp = (f, ca.vertcat(*g))
             y = ca.MX.sym("y", nx * spec.tail)
-            tail_cost = 0
-            for j in range(spec.tail):
-                xt = tail[j * nx:(j + 1) * nx]
-                xt = xt - x_ref if problem.x_ref.any() else xt
-                f += ca.bilin(P if j == spec.tail - 1 else Q, xt, xt)
-                yt = y[j * nx:(j + 1) * nx]
-                yt = yt - x_ref if problem.x_ref.any() else yt
-                tail_cost += ca.bilin(P if j == spec.tail - 1 else Q, yt, yt)
-            self._net_cost = ca.Function("net_cost", [y], [tail_cost])
-            self._net_rows = ctrl == "nh"
-            if ctrl == "nh":
+            f += self._tail_terms(tail, variant.tail_bounds)
+            self._net_cost = ca.Function("net_cost", [y], [self._tail_terms(y, variant.tail_bounds)])
+            self._net_rows = variant.tail_bounds == variants.BOUNDS_HARD
+            if self._net_rows:
                 g.append(tail)
                 lbg.append(np.tile(problem.x_lb, spec.tail))
                 ubg.append(np.tile(problem.x_ub, spec.tail))
-            elif ctrl == "nh-soft":
-                lo, hi = np.tile(problem.x_lb, spec.tail), np.tile(problem.x_ub, spec.tail)
-                finite = np.isfinite(lo) & np.isfinite(hi)
-                scale = np.where(finite, np.maximum((hi - lo) / 2, 1e-12), 1.0)
-                lo, hi = np.where(np.isfinite(lo), lo, -IPOPT_INFINITY), np.where(np.isfinite(hi), hi, IPOPT_INFINITY)
-                v = (ca.fmax(0, tail - ca.DM(hi)) + ca.fmax(0, ca.DM(lo) - tail)) / ca.DM(scale)
-                f += SOFT_TAIL_PENALTY * ca.sum1(ca.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
-        elif ctrl == "cost":
-            net = self.network.casadi_function("tail_cost_net")
-            c = net(xs[M])
-            f += ca.bilin(Q, dxs[M], dxs[M])
-            self._stage_nlp = (f, ca.vertcat(*g))
+        elif variant.network == "cost":
+            c = self.network.casadi_function("tail_cost_net")(xs[M])
             f += c[0] + c[1]
             y = ca.MX.sym("y", 2)
             self._net_cost = ca.Function("net_cost", [y], [y[0] + y[1]])
@@ -196,6 +177,26 @@ class OCP:
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.n_g = self.g.shape[0]
         self.nlp = {"x": w, "p": p, "f": f, "g": self.g}
+
+    def _tail_terms(self, tail: ca.MX, bounds: str) -> ca.MX:
+        """The objective's terms of a predicted tail: sum x~'Q x~ on its deviations (the last
+        stage weighted by P), plus, for soft tail bounds, the penalty on their violation."""
+        p, nx, n = self.problem, self.nx, self.spec.tail
+        Q, P = (ca.sparsify(ca.DM(a)) for a in (p.Q, p.P))
+        x_ref = ca.DM(p.x_ref)
+        cost = 0
+        for j in range(n):
+            xt = tail[j * nx:(j + 1) * nx]
+            xt = xt - x_ref if p.x_ref.any() else xt
+            cost += ca.bilin(P if j == n - 1 else Q, xt, xt)
+        if bounds == variants.BOUNDS_SOFT:
+            lo, hi = np.tile(p.x_lb, n), np.tile(p.x_ub, n)
+            finite = np.isfinite(lo) & np.isfinite(hi)
+            scale = np.where(finite, np.maximum((hi - lo) / 2, 1e-12), 1.0)
+            lo, hi = np.where(np.isfinite(lo), lo, -IPOPT_INFINITY), np.where(np.isfinite(hi), hi, IPOPT_INFINITY)
+            v = (ca.fmax(0, tail - ca.DM(hi)) + ca.fmax(0, ca.DM(lo) - tail)) / ca.DM(scale)
+            cost += SOFT_TAIL_PENALTY * ca.sum1(ca.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
+        return cost
 
     def _check_network(self) -> None:
         kind = NETWORK_KIND.get(self.spec.controller)

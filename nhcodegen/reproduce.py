@@ -47,7 +47,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import __version__
+from . import __version__, variants
 from .errors import NhError
 from .files import write_text_atomic
 
@@ -59,11 +59,9 @@ PHASE_NEEDS = {"data": (), "train": ("data",), "build": ("data", "train"), "clos
                "sweep": ()}
 KINDS = ("state", "cost", "imitation")
 KIND_LABEL = {"state": "State approximation f_s", "cost": "Cost approximation f_c", "imitation": "Imitation f_imit"}
-# Table III rows: (controller, network kind, label)
-CONTROLLER_ROWS = (("baseline", None, "Baseline"), ("short", None, "Short Horizon"), ("cost", "cost", "Cost-Estimation"),
-                   ("nh", "state", "Neural Horizon"), ("nh-nobounds", "state", "Neural Horizon w/o s.b."),
-                   ("imitation", "imitation", "Imitation Controller"))
-OPTIMISING = ("baseline", "short", "cost", "nh", "nh-nobounds")
+# Table III rows, the paper's six controllers: (controller, network kind, label)
+CONTROLLER_ROWS = tuple((v.name, v.network, v.label) for v in variants.VARIANTS if v.paper)
+OPTIMISING = tuple(v.name for v in variants.VARIANTS if v.paper and v.optimising)
 
 # A closed loop is "stabilised" when it is feasible and its final state (t = 5 s) lies
 # within this distance of the origin in every component. Fixed before looking at results.
@@ -335,7 +333,8 @@ def task_closed_loops(problem_spec: str, controller: str, horizon: int, tail: in
     """Closed loops of one controller (one network), the backends in the given order, back to back."""
     from .controllers import ImitationController, PythonMPC
     from .network import load_network
-    from .ocp import NETWORK_KIND, OCP, OCPSpec
+    from .ocp import OCP, OCPSpec
+    from .variants import NETWORK_KIND
     from .problem import load_problem
     from .simulate import run_closed_loop
 

@@ -240,7 +240,7 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
     from .bind import compile_module
     from .build import build
     from .codegen import BuildSettings
-    from .ocp import NETWORK_KIND
+    from .variants import NETWORK_KIND
 
     specs = {}
     for name in names:

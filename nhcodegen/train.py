@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from . import variants
 from .dataset import Dataset, load_dataset
 from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
@@ -29,7 +30,7 @@ from .parallel import map_with_progress
 from .network import MLP
 from .problem import Problem, as_problem, check_same_problem
 
-KIND_CONTROLLER = {"state": "nh", "cost": "cost", "imitation": "imitation"}
+from .variants import RANKED_BY as KIND_CONTROLLER  # the controller whose closed loop ranks each kind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,7 +151,7 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
     from .simulate import run_closed_loop
 
     ctrl = KIND_CONTROLLER[kind]
-    if ctrl == "imitation":
+    if not variants.get(ctrl).optimising:
         controller = ImitationController(problem, net)
     else:
         controller = PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), net))

@@ -24,7 +24,8 @@ from .errors import NhError
 from .codegen import NETWORK_FILE
 from .models import controller_network
 from .network import load_network
-from .ocp import NETWORK_KIND, OCP, OCPSpec
+from .ocp import OCP, OCPSpec
+from .variants import NETWORK_KIND
 from .problem import check_same_problem, unit_suffix
 from .simulate import run_closed_loop
 

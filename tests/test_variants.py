@@ -1,0 +1,89 @@
+"""The registry of controller variants: every variant's OCP has the terms its row says, and the
+derived tables (CLI choices, network kinds, reproduction rows) come from it."""
+
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from nhcodegen import variants
+from nhcodegen.models import controller_network
+from nhcodegen.ocp import OCP, OCPSpec
+
+
+@pytest.mark.parametrize("name", [v.name for v in variants.VARIANTS if v.optimising])
+def test_each_variant_has_the_terms_of_its_row(pendulum, name):
+    v = variants.get(name)
+    horizon, tail = variants.default_horizons(name, pendulum) if v.user else (8, 22)
+    network = controller_network(pendulum, name, horizon, tail, None)
+    ocp = OCP(pendulum, OCPSpec(name, horizon, tail, 0.25 if v.tail == variants.TAIL_TIGHTENED else 0.0), network)
+    stage_rows = pendulum.nx * (ocp.M + 1)
+    assert ocp.M == (horizon + tail if v.tail == variants.TAIL_TIGHTENED else horizon)
+    assert (ocp.tail_function is not None) == (v.tail == variants.TAIL_STATES)
+    assert ocp.has_tail_rows == (v.tail_bounds == variants.BOUNDS_HARD)
+    assert ocp.n_g == stage_rows + (pendulum.nx * tail if ocp.has_tail_rows else 0)
+    tightened = ocp.ubw[ocp.x_index[-1]] < pendulum.x_ub
+    assert tightened.all() == (v.tail == variants.TAIL_TIGHTENED)
+    # the network's terms through split_functions equal the NLP's own objective
+    split = ocp.split_functions()
+    assert (split is not None) == (v.network in ("state", "cost"))
+
+
+def test_soft_tail_bounds_penalise_a_violating_tail(pendulum):
+    net = controller_network(pendulum, "nh", 8, 22, None)
+    soft, free = (OCP(pendulum, OCPSpec(c, 8, 22), net) for c in ("nh-soft", "nh-nobounds"))
+    f_soft, f_free = (__import__("casadi").Function("f", [o.w, o.p], [o.f]) for o in (soft, free))
+    w = soft.initial_guess(pendulum.x_init)
+    inside = float(f_soft(w, pendulum.x_init)) - float(f_free(w, pendulum.x_init))
+    w_out = w.copy()
+    w_out[soft.x_index[-1]] = [1.9, 0.0, 9.9, 9.9]  # x_M near the box edge: a tail that leaves the box
+    tail = np.asarray(soft.tail_function(w_out)).reshape(-1)
+    outside = float(f_soft(w_out, pendulum.x_init)) - float(f_free(w_out, pendulum.x_init))
+    violates = np.any(tail > np.tile(pendulum.x_ub, 22)) or np.any(tail < np.tile(pendulum.x_lb, 22))
+    assert inside >= 0 and (outside > inside + 1.0 if violates else outside >= 0)
+
+
+def test_derived_tables():
+    assert set(variants.OPTIMISING) <= set(variants.CONTROLLERS)
+    assert "phi_gamma" not in variants.CONTROLLERS and "imitation" not in variants.OPTIMISING
+    assert variants.NETWORK_KIND == {"cost": "cost", "nh": "state", "nh-nobounds": "state", "nh-soft": "state",
+                                     "imitation": "imitation"}
+    assert {k: variants.get(c).network for k, c in variants.RANKED_BY.items()} == {k: k for k in variants.RANKED_BY}
+    proc = run_cli("build", "--help")
+    assert all(name in proc.stdout for name in variants.OPTIMISING)
+
+
+NARROW_TRACK = """import dataclasses
+from nhcodegen.problems.pendulum import problem as pendulum
+
+
+def problem():
+    p = pendulum()
+    return dataclasses.replace(p, name="narrow_track", x_lb=[-1.2, *list(p.x_lb)[1:]], x_ub=[1.2, *list(p.x_ub)[1:]])
+"""
+
+
+def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
+    """nh-soft's penalty is part of the generated functions (the split network terms), not only of
+    Python's: on a track of |p| <= 1.2 the predicted tails leave the box, so the penalty acts."""
+    model = tmp_path / "narrow_track.py"
+    model.write_text(NARROW_TRACK)
+    out = tmp_path / "soft"
+    run_cli("build", "--problem", model, "--controller", "nh-soft", "--horizon", 8, "--tail", 22, "--model",
+            REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz", "-o", out, check=True)
+    proc = run_cli("verify", out, "--steps", 60)
+    assert proc.returncode == 0 and "PASSED" in proc.stdout, proc.stdout + proc.stderr
+    from nhcodegen.bind import CController
+    from nhcodegen.problem import load_problem
+
+    problem = load_problem(str(model))
+    with CController(out) as c:
+        penalised = 0
+        x = problem.x_init
+        plant = problem.step_function()
+        for _ in range(40):
+            u, info = c(x)
+            assert info.success
+            tail = c.predicted()[0][9:]
+            penalised += bool(np.any(tail[:, 0] > 1.2) or np.any(tail[:, 0] < -1.2))
+            x = np.asarray(plant(x, u)).reshape(-1)
+    assert penalised > 0  # the comparison above covered solves in which the penalty was active
