@@ -26,17 +26,9 @@ from .controllers import PythonMPC
 from .ocp import OCP, OCPSpec
 from .errors import NhError
 from .problem import load_problem
+from .simulate import solve_time_stats
 
 PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
-
-
-def _stats(ms: np.ndarray) -> dict[str, float]:
-    if ms.size == 0:
-        return {k: float("nan") for k in ("median", "p95", "p99", "max", "max_after_first", "mean")}
-    # step 0 is a cold start (no previous solution): firmware can take it before its first deadline
-    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
-            "max": float(ms.max()), "max_after_first": float(ms[1:].max()) if ms.size > 1 else float("nan"),
-            "mean": float(ms.mean())}
 
 
 def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, dict[str, Any]]:
@@ -77,7 +69,7 @@ def ipopt_floor(run: dict[str, Any]) -> dict[str, Any]:
     Also the per-iteration split, so the share the generated code can still win is visible."""
     ms, fn = run["ms"], run["fn_ms"]
     it = np.maximum(run["iters"], 1)
-    return {"floor_ms": _stats(ms - fn), "functions_ms": _stats(fn), "function_share": float(np.sum(fn) / np.sum(ms)),
+    return {"floor_ms": solve_time_stats(ms - fn), "functions_ms": solve_time_stats(fn), "function_share": float(np.sum(fn) / np.sum(ms)),
             "floor_per_iteration_ms": float(np.median((ms - fn)[1:] / it[1:])) if ms.size > 1 else float("nan"),
             "functions_per_iteration_ms": float(np.median(fn[1:] / it[1:])) if ms.size > 1 else float("nan")}
 
@@ -169,7 +161,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
                 if n in runs and n not in result["ipopt_floor"]:
                     result["ipopt_floor"][n] = ipopt_floor(runs[n])
             for n, r in runs.items():
-                result["closed_loops"].setdefault(n, {"solve_ms": _stats(r["ms"]), "iterations": r["iterations"],
+                result["closed_loops"].setdefault(n, {"solve_ms": solve_time_stats(r["ms"]), "iterations": r["iterations"],
                                                       "cost": r["cost"], "feasible": r["feasible"], "steps": r["steps"],
                                                       "measured_against": fast if n == slow else slow})
             result["ratios"][f"{slow}_over_{fast}"] = _ratio(runs[slow]["ms"], runs[fast]["ms"])

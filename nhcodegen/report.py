@@ -23,12 +23,8 @@ from . import machine
 from .bind import CController
 from .errors import NhError
 from .files import write_text_atomic
+from .simulate import solve_time_stats
 from .verify import lockstep, python_twin
-
-
-def _stats(ms: np.ndarray) -> dict[str, float]:
-    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
-            "max": float(ms.max()), "mean": float(ms.mean()), "std": float(ms.std()), "min": float(ms.min())}
 
 
 def code_size(binary: Path) -> dict[str, int]:
@@ -141,7 +137,7 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     result: dict[str, Any] = {
         "build": str(build_dir), "controller": man["ocp"]["controller"], "horizon": man["ocp"]["horizon"],
         "tail": man["ocp"]["tail"], "target": man["settings"].get("target", "native"), "steps": int(len(c_ms)),
-        "c_solve_ms": _stats(c_ms), "python_solve_ms": _stats(py_ms),
+        "c_solve_ms": solve_time_stats(c_ms), "python_solve_ms": solve_time_stats(py_ms),
         "speedup_python_over_c": {"median_of_pairwise_ratios": float(np.median(ratio)), "min": float(ratio.min()),
                                   "max": float(ratio.max())},
         "iterations": {"c_total": int(ls.c_iter.sum()), "c_max": int(ls.c_iter.max()), "python_total": int(ls.py_iter.sum()),

@@ -50,6 +50,7 @@ import numpy as np
 from . import __version__, variants
 from .errors import NhError
 from .files import write_text_atomic
+from .simulate import STABILISED_TOL, solve_time_stats
 
 FORMAT = "nhcodegen-reproduce"
 FORMAT_VERSION = 1
@@ -63,9 +64,8 @@ KIND_LABEL = {"state": "State approximation f_s", "cost": "Cost approximation f_
 CONTROLLER_ROWS = tuple((v.name, v.network, v.label) for v in variants.VARIANTS if v.paper)
 OPTIMISING = tuple(v.name for v in variants.VARIANTS if v.paper and v.optimising)
 
-# A closed loop is "stabilised" when it is feasible and its final state (t = 5 s) lies
-# within this distance of the origin in every component. Fixed before looking at results.
-STABILISED_TOL = 0.1
+# A closed loop is "stabilised" when it is feasible and its final state (t = 5 s) lies within
+# simulate.STABILISED_TOL of the reference in every component (the one definition of the project).
 # the pole alone: |theta_T| and |omega_T| below this
 UPRIGHT_TOL = 0.05
 
@@ -379,7 +379,7 @@ def task_sweep(problem_spec: str, horizon: int, steps: int) -> dict:
 
 # ============================================================================ classification
 def stabilised(summary: dict) -> bool:
-    return bool(summary["feasible"]) and float(summary["final_state_norm"]) < STABILISED_TOL
+    return bool(summary["feasible"]) and float(summary["final_state_norm"]) < STABILISED_TOL  # final_state_norm: |x_T - x_ref|
 
 
 def upright(summary: dict, problem) -> bool:
@@ -745,13 +745,6 @@ def _pool(runs: Iterable[dict]) -> np.ndarray:
     return np.concatenate(arrays) if arrays else np.zeros(0)
 
 
-def _stats(ms: np.ndarray) -> dict[str, float | int | None]:
-    if ms.size == 0:
-        return {"n": 0, "mean": None, "std": None, "median": None, "p95": None, "max": None}
-    return {"n": int(ms.size), "mean": float(ms.mean()), "std": float(ms.std()), "median": float(np.median(ms)),
-            "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
-
-
 def flat_runs(closed: Sequence[dict]) -> list[dict]:
     """One record per closed loop (the report's ``closed_loops``): summary and per-step ms."""
     out = []
@@ -782,7 +775,7 @@ def table3(runs: Sequence[dict]) -> list[dict]:
                 ref = next(f for f in first if f["task"] == r["task"])
                 spread = max(spread, abs(r["summary"]["cost"] - ref["summary"]["cost"]))
             rows.append({"controller": ctrl, "label": label, "backend": backend, "runs": [r["id"] for r in sel],
-                         "networks": len(first), "time_ms": _stats(_pool(sel)),
+                         "networks": len(first), "time_ms": solve_time_stats(_pool(sel)),
                          "J_min": min(J), "J_max": max(J), "J_repeat_spread": spread,
                          "feasible": sum(r["summary"]["feasible"] for r in first),
                          "stabilised": sum(stabilised(r["summary"]) for r in first),
@@ -818,7 +811,7 @@ def backend_comparison(runs: Sequence[dict]) -> list[dict]:
             continue
         c_ms = _pool(r for r in sel if r["backend"] == "c")
         p_ms = _pool(r for r in sel if r["backend"] == "python")
-        rows.append({"controller": ctrl, "label": label, "pairs": pairs, "c_ms": _stats(c_ms), "python_ms": _stats(p_ms),
+        rows.append({"controller": ctrl, "label": label, "pairs": pairs, "c_ms": solve_time_stats(c_ms), "python_ms": solve_time_stats(p_ms),
                      "ratio_median_per_step": float(np.median(np.concatenate(ratios))),
                      "ratio_of_means": float(p_ms.mean() / c_ms.mean()),
                      "J_max_rel_diff": j_rel, "same_feasibility": bool(same_feas)})
@@ -852,7 +845,7 @@ def sweep_rows(sweep: Sequence[dict], problem) -> list[dict]:
     return [{"horizon": r["horizon"], "feasible": r["summary"]["feasible"], "first_failure_step": r["summary"]["first_failure_step"],
              "cost": r["summary"]["cost"], "final_state_norm": r["summary"]["final_state_norm"],
              "stabilised": stabilised(r["summary"]), "upright": upright(r["summary"], problem),
-             "mean_ms": _stats(np.asarray(r["solve_time"]) * 1e3)["mean"]} for r in sweep]
+             "mean_ms": solve_time_stats(np.asarray(r["solve_time"]) * 1e3)["mean"]} for r in sweep]
 
 
 # ============================================================================ formatting

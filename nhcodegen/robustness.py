@@ -25,9 +25,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import NhError
-from .simulate import BOUND_TOLERANCE, run_closed_loop
+from . import variants
+from .simulate import BOUND_TOLERANCE, STABILISED_TOL, final_deviation, run_closed_loop
 
-STABLE_TOL = 0.05  # stabilised: final |x|_inf below this
+STABLE_TOL = STABILISED_TOL  # stabilised: the final state within this of x_ref (simulate's one definition)
 
 # Causes of a failed solve, and the statuses of both backends that mean each of them.
 CAUSES = ("infeasible", "iter_limit", "time_limit", "numerical", "other", "x0_out")
@@ -82,16 +83,6 @@ class ControllerSpec:
         return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra))
 
 
-def default_horizons(problem, controller: str) -> tuple[int, int]:
-    """The problem's own horizons: N for the baseline, M for the rest (tail N - M)."""
-    N, M = problem.horizon, problem.short_horizon
-    if controller == "baseline":
-        return N, 0
-    if controller == "short":
-        return M, 0
-    return M, N - M
-
-
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     lo = problem.sample_center - problem.sample_halfwidth
@@ -106,7 +97,7 @@ def run_start(problem, controller, x0: np.ndarray, steps: int) -> dict[str, Any]
     ok = np.array([c is None for c in causes])
     after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
     counts = {c: int(sum(k == c for k in causes)) for c in CAUSES}
-    final = float(np.abs(r.states[-1]).max())
+    final = final_deviation(problem, r.states)
     return {"x0": x0.tolist(), "failures": int((~ok).sum()), "feasible": bool(ok.all()),
             "failures_by_cause": counts, "first_failure_step": int(np.argmin(ok)) if not ok.all() else None,
             "first_failure_cause": causes[int(np.argmin(ok))] if not ok.all() else None,
@@ -244,7 +235,7 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
 
     specs = {}
     for name in names:
-        h, t = default_horizons(problem, name)
+        h, t = variants.default_horizons(name, problem)
         net = model if NETWORK_KIND.get(name) == "state" else None
         for backend in backends:
             build_dir = None

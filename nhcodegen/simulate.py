@@ -22,6 +22,25 @@ from .problem import Problem
 # Violations below this are the solver's own tolerance (IPOPT relaxes bounds by
 # bound_relax_factor = 1e-8 relative), not a controller crossing a bound.
 BOUND_TOLERANCE = 1e-6
+# A closed loop is "stabilised" when its final state lies within this of the reference x_ref
+# in every component (the paper's 5 s swing-up ends within 1e-3 of it).
+STABILISED_TOL = 0.05
+
+
+def solve_time_stats(ms) -> dict[str, Any]:
+    """Statistics of per-step solve times [ms], the one definition every table and report uses.
+    ``max_after_first``: step 0 is a cold start, which firmware can take before its first deadline."""
+    ms = np.asarray(ms, dtype=float).reshape(-1)
+    if ms.size == 0:
+        return {"n": 0, **{k: None for k in ("mean", "std", "min", "median", "p95", "p99", "max", "max_after_first")}}
+    return {"n": int(ms.size), "mean": float(ms.mean()), "std": float(ms.std()), "min": float(ms.min()),
+            "median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
+            "max": float(ms.max()), "max_after_first": float(ms[1:].max()) if ms.size > 1 else None}
+
+
+def final_deviation(problem: Problem, states: np.ndarray) -> float:
+    """max-norm of x_T - x_ref: how far from the regulated point the closed loop ends."""
+    return float(np.abs(np.asarray(states)[-1] - problem.x_ref).max())
 
 
 @dataclasses.dataclass
@@ -62,8 +81,6 @@ class ClosedLoop:
         return np.maximum(0.0, np.maximum(self.states - p.x_ub, p.x_lb - self.states)).max(axis=1, initial=0.0)
 
     def summary(self, **extra: Any) -> dict[str, Any]:
-        ms = self.solve_time * 1e3
-        stat = (lambda f: float(f(ms)) if ms.size else 0.0)
         return {
             "controller": self.controller,
             "backend": self.backend,
@@ -74,9 +91,7 @@ class ClosedLoop:
             "first_failure_step": self.first_failure_step,
             "first_failure_time": None if self.feasible else self.first_failure_step * self.problem.ts,
             "cost": self.cost,
-            "solve_ms": {"median": stat(np.median), "p95": stat(lambda a: np.percentile(a, 95)),
-                         "p99": stat(lambda a: np.percentile(a, 99)), "max": stat(np.max), "mean": stat(np.mean),
-                         "std": stat(np.std)},
+            "solve_ms": solve_time_stats(self.solve_time * 1e3),
             "iterations": {"total": int(self.iterations.sum()), "max": int(self.iterations.max(initial=0))},
             "max_input_violation": float(self.input_violation.max(initial=0.0)),
             "max_state_violation": float(self.state_violation.max(initial=0.0)),
@@ -84,7 +99,8 @@ class ClosedLoop:
             "bound_tolerance": BOUND_TOLERANCE,
             "bounds_respected": bool(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0)) <= BOUND_TOLERANCE),
             "final_state": self.states[-1].tolist(),
-            "final_state_norm": float(np.linalg.norm(self.states[-1], np.inf)),
+            "final_state_norm": final_deviation(self.problem, self.states),
+            "stabilised": final_deviation(self.problem, self.states) < STABILISED_TOL,
         }
 
 

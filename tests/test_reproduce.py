@@ -17,6 +17,7 @@ import pytest
 
 from conftest import run_cli
 from nhcodegen.reproduce import QUICK
+from nhcodegen.simulate import STABILISED_TOL
 
 pytestmark = pytest.mark.slow
 
@@ -127,7 +128,7 @@ def test_every_closed_loop_record_is_consistent(quick):
         assert ms.size == n_expected
         assert math.isclose(ms.mean(), s["solve_ms"]["mean"], rel_tol=1e-9)
         assert math.isclose(np.median(ms), s["solve_ms"]["median"], rel_tol=1e-9)
-        assert r["stabilised"] == (s["feasible"] and s["final_state_norm"] < 0.1)
+        assert r["stabilised"] == (s["feasible"] and s["final_state_norm"] < STABILISED_TOL)
 
 
 def test_table3_cells_recomputed_from_json(quick):
@@ -216,7 +217,7 @@ def test_table2_and_sweep_recomputed_from_json(quick):
     for row, rec in zip(sweep, rep["sweep"]):
         s = rec["summary"]
         assert close(numbers(row["J"])[0], s["cost"]) and close(numbers(row["‖x_T‖∞"])[0], s["final_state_norm"])
-        assert row["stabilised"] == ("yes" if s["feasible"] and s["final_state_norm"] < 0.1 else "no")
+        assert row["stabilised"] == ("yes" if s["feasible"] and s["final_state_norm"] < STABILISED_TOL else "no")
         assert row["feasible"] == "yes" if s["feasible"] else row["feasible"].startswith("no")
         assert close(numbers(row["mean ms"])[0], float(np.mean(rec["solve_ms"])))
     n30 = next(r for r in rep["sweep"] if r["horizon"] == 30)["summary"]

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from nhcodegen import robustness
+from nhcodegen import robustness, variants
 from nhcodegen.problem import load_problem
 from nhcodegen.robustness import ControllerSpec
 
@@ -24,10 +24,10 @@ def test_statuses_of_both_backends_map_to_the_same_causes():
 
 def test_horizons_are_the_problems_own():
     tp = load_problem("examples/models/torque_pendulum.py")
-    assert robustness.default_horizons(tp, "baseline") == (60, 0)
-    assert robustness.default_horizons(tp, "short") == (15, 0)
-    assert robustness.default_horizons(tp, "nh") == (15, 45)
-    assert robustness.default_horizons(load_problem("pendulum"), "nh-soft") == (8, 22)
+    assert variants.default_horizons("baseline", tp) == (60, 0)
+    assert variants.default_horizons("short", tp) == (15, 0)
+    assert variants.default_horizons("nh", tp) == (15, 45)
+    assert variants.default_horizons("nh-soft", load_problem("pendulum")) == (8, 22)
 
 
 def test_records_and_table_of_c_controllers(nh_build, pendulum, tmp_path):
