@@ -294,21 +294,13 @@ def _dataset(path: str):
 
 def task_train_seed(data_path: str, kind: str, train_spec: dict, seed: int) -> dict:
     """Train one seed: fit, R^2 / Assumption 1 on the validation split, closed-loop rank."""
-    from .train import TrainSpec, closed_loop_rank, evaluate, features_labels, fit
+    from .train import TrainSpec, train_one_seed
 
     with _TASK_LOCK:
         spec = TrainSpec(**{**train_spec, "hidden": tuple(train_spec["hidden"])})
         data = _dataset(data_path)
-        problem = data.problem()
-        x, y = features_labels(problem, data, kind, "train")
-        t0 = time.perf_counter()
-        net = fit(x, y, spec, seed)
-        seconds = time.perf_counter() - t0
-        metrics = evaluate(net, problem, data, kind, float(data.meta["gamma"]))
-        closed = closed_loop_rank(net, problem, kind, data.horizon, data.tail)
-        return {"seed": seed, "weights": net.weights, "biases": net.biases,
-                "scaling": [net.in_mean, net.in_std, net.out_mean, net.out_std],
-                "metrics": metrics, "closed_loop": closed, "train_seconds": seconds}
+        result = train_one_seed(data, data.problem(), spec, seed)
+        return {**result, "scaling": list(result["scaling"])}
 
 
 def task_build(controller: str, horizon: int, tail: int, problem: str, model_path: str | None, out_dir: str) -> dict:
@@ -524,18 +516,12 @@ class Study:
 
     def _save_seed(self, kind: str, res: dict, path: Path, key: str) -> dict:
         from .network import MLP
+        from .train import network_metadata
 
-        spec = self.train_spec(kind)
-        meta = {"kind": kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": self.problem.name,
-                "problem_digest": self.problem.digest(), "problem_description": self.problem.describe(),
-                "state_names": list(self.problem.state_names),
-                "horizon": self.s.horizon, "tail": self.s.tail, "gamma": self.s.gamma,
-                "data_hash": self.data["content_hash"], "data_command": self.data.get("command"),
-                "train_command": self.command,
-                "training": {**dataclasses.asdict(spec), "seed": res["seed"], "seeds": self.s.seeds, "keep": self.s.keep,
-                             "seconds": res["train_seconds"]},
-                "metrics": res["metrics"], "closed_loop": res["closed_loop"], "reproduce_key": key}
-        meta["training"]["hidden"] = list(spec.hidden)
+        meta = network_metadata(self.problem, self.train_spec(kind), res, horizon=self.s.horizon, tail=self.s.tail,
+                                gamma=self.s.gamma, data_hash=self.data["content_hash"],
+                                data_command=self.data.get("command"), train_command=self.command, seeds=self.s.seeds,
+                                keep=self.s.keep, reproduce_key=key)
         net = MLP([np.asarray(w) for w in res["weights"]], [np.asarray(b) for b in res["biases"]],
                   *(np.asarray(a) for a in res["scaling"]), _jsonable(meta))
         net.save(path)

@@ -171,17 +171,24 @@ def _init(data_path: str, queue) -> None:
     _W.update(data=data, problem=data.problem(), queue=queue)
 
 
-def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
-    spec, seed = args
-    data, problem, queue = _W["data"], _W["problem"], _W["queue"]
+def network_metadata(problem: Problem, spec: TrainSpec, result: dict[str, Any], *, horizon: int, tail: int,
+                     gamma: float, data_hash: str, data_command: str | None, train_command: str | None, seeds: int,
+                     keep: int, **extra: Any) -> dict[str, Any]:
+    """What a saved network says about itself: its problem (embedded), the data and the exact
+    commands that made it, its training settings and metrics (``result`` of :func:`train_one_seed`)."""
+    return {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
+            "problem_digest": problem.digest(), "problem_description": problem.describe(),
+            "state_names": list(problem.state_names), "horizon": horizon, "tail": tail, "gamma": gamma,
+            "data_hash": data_hash, "data_command": data_command, "train_command": train_command,
+            "training": {**dataclasses.asdict(spec), "hidden": list(spec.hidden), "seed": result["seed"], "seeds": seeds,
+                         "keep": keep, "seconds": result["train_seconds"]},
+            "metrics": result["metrics"], "closed_loop": result["closed_loop"], **extra}
+
+
+def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, progress=None) -> dict[str, Any]:
+    """Fit one seed, then its validation metrics (R^2, Assumption 1) and its closed-loop rank:
+    plain data (arrays and numbers), so that a worker process or a Dask task can return it."""
     x, y = features_labels(problem, data, spec.kind, "train")
-    last = [0]
-
-    def progress(epoch, loss):
-        if queue is not None:
-            queue.put((seed, epoch - last[0], loss))
-        last[0] = epoch
-
     t0 = time.perf_counter()
     net = fit(x, y, spec, seed, progress)
     seconds = time.perf_counter() - t0
@@ -190,6 +197,19 @@ def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
     return {"seed": seed, "weights": net.weights, "biases": net.biases,
             "scaling": (net.in_mean, net.in_std, net.out_mean, net.out_std),
             "metrics": metrics, "closed_loop": cl, "train_seconds": seconds}
+
+
+def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
+    spec, seed = args
+    data, problem, queue = _W["data"], _W["problem"], _W["queue"]
+    last = [0]
+
+    def progress(epoch, loss):
+        if queue is not None:
+            queue.put((seed, epoch - last[0], loss))
+        last[0] = epoch
+
+    return train_one_seed(data, problem, spec, seed, progress)
 
 
 def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
@@ -234,14 +254,9 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     base = f"{problem.name}_{spec.kind}_{data.horizon}_{data.tail}"
     saved = []
     for rank, r in enumerate(kept):
-        meta = {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
-                "problem_digest": problem.digest(), "problem_description": problem.describe(),
-                "state_names": list(problem.state_names),
-                "horizon": data.horizon, "tail": data.tail, "gamma": data.meta["gamma"],
-                "data_hash": data.meta["content_hash"], "data_command": data.meta.get("command"),
-                "train_command": command, "training": {**dataclasses.asdict(spec), "seed": r["seed"], "seeds": seeds, "keep": keep,
-                                                       "seconds": r["train_seconds"]},
-                "metrics": r["metrics"], "closed_loop": r["closed_loop"], "rank": rank}
+        meta = network_metadata(problem, spec, r, horizon=data.horizon, tail=data.tail, gamma=data.meta["gamma"],
+                                data_hash=data.meta["content_hash"], data_command=data.meta.get("command"),
+                                train_command=command, seeds=seeds, keep=keep, rank=rank)
         net = MLP(r["weights"], r["biases"], *r["scaling"], meta)
         path = net.save(out_dir / f"{base}_seed{r['seed']}.npz")
         saved.append(str(path))
