@@ -15,7 +15,7 @@
  * 1e-14 of the terms that formed it) is reported as a singular matrix: IPOPT then
  * regularises (delta_w, delta_c) and factorises again, as it does with MA27. There is no
  * growth test (MA27's threshold CNTL(1) is ignored): one at IPOPT's 1/ma27_pivtol made IPOPT
- * regularise ordinary pendulum factorisations (3099 iterations instead of 705 on the swing-up);
+ * regularise ordinary, well-conditioned factorisations (several times the iterations);
  * IPOPT's iterative refinement and residual checks catch an inaccurate solve. The generated controllers pass a
  * stage-wise order that needs no pivoting when every variable without bounds has a positive
  * weight; the code generator picks MUMPS where that is not so (codegen.kkt_solver_choice).

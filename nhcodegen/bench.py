@@ -1,4 +1,4 @@
-"""``nhcodegen bench``: the performance figures of issue 6 in one invocation.
+"""``nhcodegen bench``: the performance figures in one invocation.
 
 Each compared pair of controllers runs its closed loops interleaved step by step (each on
 its own plant), so machine noise hits both alike; every ratio is the median of per-step
@@ -124,7 +124,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     say(f"closed loops, interleaved in pairs ({steps} steps)")
     # name -> (build, options on top of the controller's runtime defaults). "primal": the
     # primal-only warm start (the defaults warm-start the duals too); "mumps": IPOPT's MUMPS
-    # instead of nhcodegen's KKT solver. Before/after of issue 6 in one run.
+    # instead of nhcodegen's KKT solver (MUMPS + primal: the controller before both, in the same run).
     variants = {
         "c_nh": (nh_dir, {}), "c_nh_primal": (nh_dir, {"warm_start": 0}),
         "c_nh_mumps": (nh_dir, {"linear_solver_mumps": 1}),
