@@ -24,8 +24,12 @@ from .network import MLP
 from .ocp import OCP, OCPSpec
 from .problem import as_problem, check_network_problem
 
-ARTIFACTS = ("libnhmpc.a", "main_nhmpc")
-PKG_CONFIG_FILE = "nhmpc.pc"
+
+def artifacts(name: str = codegen.DEFAULT_NAME) -> tuple[str, ...]:
+    files = codegen.output_files(name)
+    return (files["library"], files["main"])
+
+
 
 
 def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
@@ -33,25 +37,31 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
     the controller, IPOPT, the C++ runtime of the IPOPT adapter and libm; for a cross build
     also the sysroot and the -rpath-link that lets the linker find IPOPT's own libraries.
     Paths are relative to the file itself (``${pcfiledir}``): the build directory can move."""
+    name = settings.name
+    files = codegen.output_files(name)
     head = [f"# {settings.controller} controller (horizon {settings.horizon}, tail {settings.tail}) of problem "
             f"{problem_name}, target {settings.target}",
-            f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{PKG_CONFIG_FILE}) -o app",
+            f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{files['pkg_config']}) -o app",
             "prefix=${pcfiledir}"]
     if settings.target == "native":
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin")
-        cflags, libs = f"-I${{prefix}} -I{include}", "${prefix}/libnhmpc.a -lipopt -lstdc++ -lm"
+        cflags, libs = f"-I${{prefix}} -I{include}", f"${{prefix}}/{files['library']} -lipopt -lstdc++ -lm"
     else:
         target = targets.get(settings.target)
         head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
         head.append(f"sysroot={targets.sysroot()}")
         libdirs = ":".join(f"${{sysroot}}{d}" for d in ("/usr/lib", f"/usr/lib/{target.triple}", f"/lib/{target.triple}"))
         cflags = "-I${prefix} --sysroot=${sysroot} -I${sysroot}/usr/include/coin"
-        libs = f"${{prefix}}/libnhmpc.a --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
-    return "\n".join([*head, "", "Name: nhmpc", f"Description: nhcodegen controller for problem {problem_name}",
+        libs = f"${{prefix}}/{files['library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
+    return "\n".join([*head, "", f"Name: {name}", f"Description: nhcodegen controller for problem {problem_name}",
                       f"Version: {codegen.__version__}", f"Cflags: {cflags}", f"Libs: {libs}", ""])
 
 
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
+    try:
+        codegen.check_name(settings.name)
+    except ValueError as exc:
+        raise NhError(f"--{exc}") from None
     problem = as_problem(settings.problem)
     if settings.controller == "imitation":
         raise NhError("--controller imitation: has no optimisation to generate; choose nh, nh-nobounds, nh-soft, cost, baseline or short")
@@ -94,11 +104,12 @@ def cmake_build(src: Path, build_dir: Path, log: Path, extra: list[str] | None =
 
 def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSettings, out: Path,
                      digest: str) -> dict[str, Any]:
-    exported = codegen.export_functions(ocp, out)
+    exported = codegen.export_functions(ocp, out, settings.name)
     if network is not None:
         network.save(out / codegen.NETWORK_FILE)
-    files = codegen.render(codegen.render_context(ocp, exported, digest), out)
-    files += ["nhmpc_functions.c", "nhmpc_functions.h"]
+    files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name), out)
+    names = codegen.output_files(settings.name)
+    files += [names["functions"], names["functions_header"]]
     return codegen.manifest(ocp, settings, network, digest, out, files)
 
 
@@ -109,7 +120,8 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
     ocp, network = resolve(settings)
     digest = codegen.input_hash(ocp, settings, network)
     manifest_path = out_dir / "manifest.json"
-    if not force and manifest_path.is_file() and all((out_dir / a).is_file() for a in ARTIFACTS):
+    built = artifacts(settings.name)
+    if not force and manifest_path.is_file() and all((out_dir / a).is_file() for a in built):
         try:
             old = json.loads(manifest_path.read_text())
         except json.JSONDecodeError:
@@ -131,14 +143,15 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         build_dir = Path(tempfile.mkdtemp(prefix="nhmpc-cmake-"))
         try:
             cmake_build(tmp, build_dir, log, extra=cmake_extra)
-            for artifact in ARTIFACTS:
+            for artifact in built:
                 shutil.copy2(build_dir / artifact, tmp / artifact)
         finally:
             shutil.rmtree(build_dir, ignore_errors=True)
-        man["artifacts"] = {a: (tmp / a).stat().st_size for a in ARTIFACTS}
-        man["artifact_digests"] = {a: hashlib.sha256((tmp / a).read_bytes()).hexdigest() for a in ARTIFACTS}
+        man["artifacts"] = {a: (tmp / a).stat().st_size for a in built}
+        man["artifact_digests"] = {a: hashlib.sha256((tmp / a).read_bytes()).hexdigest() for a in built}
         man["target"] = targets.describe(settings.target)
-        (tmp / PKG_CONFIG_FILE).write_text(pkg_config(settings, ocp.problem.name))
+        pc_file = codegen.output_files(settings.name)["pkg_config"]
+        (tmp / pc_file).write_text(pkg_config(settings, ocp.problem.name))
         (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
         # swap in the finished tree: the old one is removed only once the new one is in place
@@ -153,5 +166,5 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"output": str(out_dir), "skipped": False, "input_hash": digest, "seconds": time.perf_counter() - t0,
-            "generate_seconds": t_gen, "artifacts": man["artifacts"], "pkg_config": str(out_dir / PKG_CONFIG_FILE), "kkt_solver": man["ocp"]["kkt_solver"],
+            "generate_seconds": t_gen, "artifacts": man["artifacts"], "pkg_config": str(out_dir / pc_file), "kkt_solver": man["ocp"]["kkt_solver"],
             "kkt_solver_reason": man["ocp"]["kkt_solver_reason"]}

@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
     p.add_argument("-o", "--output", default="build/nhmpc", help="output directory")
+    p.add_argument("--name", default="nhmpc", help="the controller's name, a lowercase C identifier: prefix of its functions "
+                   "(NAME_solve), macros (NAME_NX), files (NAME.h, libNAME.a, NAME.pc) and CMake target")
     from .targets import TARGETS
 
     p.add_argument("--target", default="native", choices=tuple(TARGETS),
@@ -315,7 +317,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     problem = load_problem(args.problem)
     ctrl, horizon, tail = resolve_controller(args, problem)
-    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target)
+    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target, name=args.name)
     result = build(settings, args.output, force=args.force)
     if args.json:
         print(json.dumps(result))

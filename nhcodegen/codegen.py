@@ -65,14 +65,32 @@ def runtime_defaults(ocp: OCP) -> dict[str, float]:
     does not fit (kkt_solver_choice)."""
     own, _ = kkt_solver_choice(ocp)
     return {**options.defaults(ocp.has_tail_rows), **({} if own else {"linear_solver_mumps": 1})}
-# template -> output file; the table is the whole rendering step
+DEFAULT_NAME = "nhmpc"  # the controller's name: prefix of its C symbols, macros, files and CMake targets
+_NAME = re.compile(r"[a-z_][a-z0-9_]*")
+# template -> output file ("{}" is the controller's name); the table is the whole rendering step
 TEMPLATE_MAP = {
-    "nhmpc.h.j2": "nhmpc.h",
-    "nhmpc.c.j2": "nhmpc.c",
-    "nhmpc_cdef.h.j2": "nhmpc_cdef.h",
+    "nhmpc.h.j2": "{}.h",
+    "nhmpc.c.j2": "{}.c",
+    "nhmpc_cdef.h.j2": "{}_cdef.h",
     "CMakeLists.txt.j2": "CMakeLists.txt",
-    "main_nhmpc.c.j2": "main_nhmpc.c",
+    "main_nhmpc.c.j2": "main_{}.c",
 }
+
+
+def check_name(name: str) -> str:
+    """A controller name is a lowercase C identifier that cannot collide with the shared runtime."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or len(name) > 64:
+        raise ValueError(f"name {name!r}: must be a lowercase C identifier (letters a-z, digits, '_'; not starting with a digit)")
+    if name.startswith(DEFAULT_NAME + "_"):
+        raise ValueError(f"name {name!r}: reserved (the shared runtime uses nhmpc_*); choose another")
+    return name
+
+
+def output_files(name: str) -> dict[str, str]:
+    """The files a controller called ``name`` consists of, by role."""
+    return {"header": f"{name}.h", "source": f"{name}.c", "cdef": f"{name}_cdef.h",
+            "functions": f"{name}_functions.c", "functions_header": f"{name}_functions.h",
+            "library": f"lib{name}.a", "main": f"main_{name}", "pkg_config": f"{name}.pc"}
 NETWORK_FILE = "network.npz"  # the build's own copy of its network: the build directory is self-contained
 RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_kkt.h", "nhmpc_kkt.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
 CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")
@@ -116,22 +134,23 @@ def _named(fn: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out())
 
 
-def generated_functions(ocp: OCP) -> dict[str, ca.Function]:
+def generated_functions(ocp: OCP, name: str = DEFAULT_NAME) -> dict[str, ca.Function]:
+    """The CasADi functions of the controller, by their C names (``name`` + ``_`` + role)."""
     split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
     if split is None:
         solver = ocp.nlpsol(expand=False)
-        fns = {f"nhmpc_{n}": _named(solver.get_function(n), f"nhmpc_{n}") for n in NLP_FUNCTIONS}
+        fns = {f"{name}_{n}": _named(solver.get_function(n), f"{name}_{n}") for n in NLP_FUNCTIONS}
     else:
-        fns = {f"nhmpc_{n}": _named(split[n], f"nhmpc_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
+        fns = {f"{name}_{n}": _named(split[n], f"{name}_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
         relaxed = ocp.relaxed()
         if relaxed is not None:  # f and grad_f are the same; g, its Jacobian and the Hessian lose the tail rows
             rsplit = relaxed.split_functions()
-            fns.update({f"nhmpc_relaxed_{n}": _named(rsplit[n], f"nhmpc_relaxed_{n}")
+            fns.update({f"{name}_relaxed_{n}": _named(rsplit[n], f"{name}_relaxed_{n}")
                         for n in ("nlp_g", "nlp_jac_g", "nlp_hess_l", "tail_adjoint")})
     step = ocp.problem.step_function()
-    fns["nhmpc_step"] = _named(step, "nhmpc_step")
+    fns[f"{name}_step"] = _named(step, f"{name}_step")
     if ocp.tail_function is not None:
-        fns["nhmpc_tail_states"] = _named(ocp.tail_function, "nhmpc_tail_states")
+        fns[f"{name}_tail_states"] = _named(ocp.tail_function, f"{name}_tail_states")
     return fns
 
 
@@ -177,19 +196,20 @@ def contiguous_dense_products(text: str) -> str:
     return text.replace(_DENSE_PRODUCT_STRIDED, _DENSE_PRODUCT_CONTIGUOUS)
 
 
-def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
-    fns = generated_functions(ocp)
-    cg = ca.CodeGenerator("nhmpc_functions", {"with_header": True, "casadi_int": "int", "verbose": False})
+def export_functions(ocp: OCP, out_dir: Path, name: str = DEFAULT_NAME) -> dict[str, Any]:
+    fns = generated_functions(ocp, name)
+    # the generator's name is CasADi's prefix of its own helpers: two controllers never clash
+    cg = ca.CodeGenerator(f"{name}_functions", {"with_header": True, "casadi_int": "int", "verbose": False})
     for fn in fns.values():
         cg.add(fn)
     cg.generate(str(out_dir) + "/")
-    source = out_dir / "nhmpc_functions.c"
+    source = out_dir / f"{name}_functions.c"
     source.write_text(contiguous_dense_products(silence_unused_parameters(source.read_text())))
-    jac = fns["nhmpc_nlp_jac_g"].sparsity_out(1)
-    hess = fns["nhmpc_nlp_hess_l"].sparsity_out(0)
+    jac = fns[f"{name}_nlp_jac_g"].sparsity_out(1)
+    hess = fns[f"{name}_nlp_hess_l"].sparsity_out(0)
     if not hess.is_triu():
         raise RuntimeError("CasADi returned a Hessian that is not upper triangular")
-    step = fns["nhmpc_step"]
+    step = fns[f"{name}_step"]
     return {
         "sz_arg": max(f.sz_arg() for f in fns.values()),
         "sz_res": max(f.sz_res() for f in fns.values()),
@@ -200,14 +220,14 @@ def export_functions(ocp: OCP, out_dir: Path) -> dict[str, Any]:
         # CasADi gives the upper triangle; IPOPT wants the lower: swap row and column
         "nnz_hess": hess.nnz(), "hess_row": hess.get_col(), "hess_col": hess.row(),
         "functions": sorted(fns),
-        "relaxed": _relaxed_sparsity(fns),
+        "relaxed": _relaxed_sparsity(fns, name),
     }
 
 
-def _relaxed_sparsity(fns: dict[str, ca.Function]) -> dict[str, Any] | None:
-    if "nhmpc_relaxed_nlp_jac_g" not in fns:
+def _relaxed_sparsity(fns: dict[str, ca.Function], name: str) -> dict[str, Any] | None:
+    if f"{name}_relaxed_nlp_jac_g" not in fns:
         return None
-    jac, hess = fns["nhmpc_relaxed_nlp_jac_g"].sparsity_out(1), fns["nhmpc_relaxed_nlp_hess_l"].sparsity_out(0)
+    jac, hess = fns[f"{name}_relaxed_nlp_jac_g"].sparsity_out(1), fns[f"{name}_relaxed_nlp_hess_l"].sparsity_out(0)
     if not hess.is_triu():
         raise RuntimeError("CasADi returned a Hessian that is not upper triangular")
     return {"nnz_jac": jac.nnz(), "jac_row": jac.row(), "jac_col": jac.get_col(),
@@ -248,11 +268,12 @@ def network_context(ocp: OCP) -> dict[str, Any]:
         "x_M": ocp.x_index[ocp.M][0]}}
 
 
-def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[str, Any]:
+def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: str = DEFAULT_NAME) -> dict[str, Any]:
     p = ocp.problem
     kkt_order = ocp.kkt_elimination_order()
     n_states = ocp.M + 1 + (ocp.spec.tail if ocp.tail_function is not None else 0)
     return {
+        "prefix": name, "PREFIX": name.upper(),
         "version": __version__, "input_hash": input_hash, "controller": ocp.spec.controller,
         "problem_name": p.name, "state_names": p.state_names, "input_names": p.input_names,
         "nx": p.nx, "nu": p.nu, "horizon": ocp.M, "tail": ocp.spec.tail if ocp.tail_function is not None else 0,
@@ -291,7 +312,8 @@ def relaxed_context(ocp: OCP, sparsity: dict[str, Any] | None) -> dict[str, Any]
 def render(context: dict[str, Any], out_dir: Path) -> list[str]:
     env = _environment()
     written = []
-    for template, output in TEMPLATE_MAP.items():
+    for template, pattern in TEMPLATE_MAP.items():
+        output = pattern.format(context["prefix"])
         text = env.get_template(template).render(**context)
         for marker in ("{{", "{%", "}}", "%}"):
             if marker in text:
@@ -322,6 +344,7 @@ class BuildSettings:
     model: str | None
     target: str = "native"
     gamma: float = 0.0  # tightening of the tail (phi_gamma, the data-generation OCP)
+    name: str = DEFAULT_NAME  # prefix of every generated symbol, macro, file and CMake target
 
     def as_dict(self) -> dict[str, Any]:
         from .problem import problem_label
@@ -335,7 +358,7 @@ class BuildSettings:
 def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
     blob = {
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
-        "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
+        "name": settings.name, "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
         "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
         "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)],
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
@@ -351,7 +374,7 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
     p = ocp.problem
     return {
         "generator": "nhcodegen", "generator_version": __version__, "casadi_version": ca.__version__,
-        "input_hash": digest, "settings": settings.as_dict(),
+        "input_hash": digest, "name": settings.name, "settings": settings.as_dict(),
         "problem": p.settings(), "problem_digest": p.digest(), "problem_description": p.describe(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
                 "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),

@@ -1,0 +1,53 @@
+"""`nhcodegen build --name NAME`: every generated symbol, macro, file and target carries NAME."""
+
+import json
+import re
+import subprocess
+
+import pytest
+
+from conftest import run_cli
+
+RUNTIME_SYMBOL = re.compile(r"^nhmpc_(ipopt|kkt|mlp|status|wall_time|clip|all_finite)")
+
+
+def _defined_c_symbols(archive):
+    out = subprocess.run(["nm", "-g", "--defined-only", str(archive)], capture_output=True, text=True, check=True).stdout
+    return {line.split()[-1] for line in out.splitlines() if len(line.split()) == 3 and not line.split()[-1].startswith("_Z")}
+
+
+@pytest.fixture(scope="module")
+def named_build(tmp_path_factory):
+    out = tmp_path_factory.mktemp("named") / "ctl"
+    run_cli("build", "--name", "swing", "--controller", "short", "--horizon", 8, "-o", out, check=True)
+    return out
+
+
+def test_named_build_files_symbols_and_manifest(named_build):
+    for f in ("swing.h", "swing.c", "swing_cdef.h", "swing_functions.c", "swing_functions.h", "libswing.a",
+              "main_swing", "main_swing.c", "swing.pc"):
+        assert (named_build / f).is_file(), f
+    assert not list(named_build.glob("nhmpc.*")) and not (named_build / "libnhmpc.a").exists()
+    manifest = json.loads((named_build / "manifest.json").read_text())
+    assert manifest["name"] == "swing" and manifest["settings"]["name"] == "swing"
+    header = (named_build / "swing.h").read_text()
+    assert "#define SWING_NX 4" in header and "int swing_solve(swing_solver *s" in header
+    assert "#define NHMPC_" not in header and "nhmpc_solve" not in header
+    # every exported C symbol is the controller's own or the shared runtime's
+    foreign = {s for s in _defined_c_symbols(named_build / "libswing.a")
+               if not s.startswith("swing_") and not RUNTIME_SYMBOL.match(s) and not s.startswith("DW.ref")}
+    assert not foreign, sorted(foreign)
+    assert any(s.startswith("swing_functions_") for s in _defined_c_symbols(named_build / "libswing.a"))  # CasADi's prefix
+    assert "Name: swing" in (named_build / "swing.pc").read_text()
+    proc = subprocess.run([str(named_build / "main_swing"), "20"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "# feasible 1" in proc.stdout, proc.stdout[-400:] + proc.stderr
+
+
+@pytest.mark.parametrize("bad", ["Bad", "1x", "a-b", "nhmpc_runtime", ""])
+def test_bad_name_is_one_line_error(tmp_path, bad):
+    out = tmp_path / "x"
+    proc = run_cli("build", "--name", bad, "--controller", "short", "--horizon", 8, "-o", out)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--name" in lines[0], proc.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())
