@@ -1,11 +1,12 @@
 """cffi binding (API mode) of a built controller, behind the common Controller interface.
 
-Each build gets its own extension module named after the content of what it wraps
-(``_nhmpc_<digest of libnhmpc.a and the headers>``): a cffi module cannot be reloaded under
+Each build gets its own extension module named after the controller and the content of what it
+wraps (``_NAME_<digest of libNAME.a, the runtime and the headers>``): a cffi module cannot be reloaded under
 one name in one process, distinct names let several controllers live side by side, and a
 library that changed on disk can never be served by a module compiled from the old one. The
 compiled module is cached in ``BUILD/_cffi``, or in the user cache when the build directory is
-read-only.
+read-only. The C functions are reached through the build's name (manifest ``name``, default
+``nhmpc``) in one place, :class:`CApi`.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from .errors import NhError
 from .files import content_digest, user_cache
 
 SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
-# Every cffi module links its own copy of libnhmpc.a, so each has its own C-side solve
+DEFAULT_NAME = "nhmpc"  # builds from before --name
+# Every cffi module links its own copy of the runtime (libnhmpc_runtime.a), so each has its own C-side solve
 # lock; MUMPS' global state is shared by all of them. One Python lock serialises the
 # solves of every controller loaded in this process (cffi releases the GIL meanwhile).
 _SOLVE_LOCK = threading.Lock()
@@ -114,20 +116,36 @@ def _module_cache(build_dir: Path) -> Path:
                   f"({build_dir / '_cffi'} nor {user_cache('cffi')}); set XDG_CACHE_HOME to a writable directory")
 
 
+def build_name(man: dict[str, Any]) -> str:
+    """The controller's name (prefix of its C symbols and files) a manifest records."""
+    name = man.get("name", DEFAULT_NAME)
+    if not isinstance(name, str) or not name.isidentifier() or name != name.lower():
+        raise NhError(f"manifest.json has an invalid controller name {name!r}; rebuild with nhcodegen build --force")
+    return name
+
+
+def _files(build_dir: Path, name: str) -> dict[str, Path]:
+    """The files of a build the binding wraps (the runtime archive only in builds that have one)."""
+    return {"library": build_dir / f"lib{name}.a", "runtime": build_dir / "libnhmpc_runtime.a",
+            "cdef": build_dir / f"{name}_cdef.h", "header": build_dir / f"{name}.h", "main": build_dir / f"main_{name}"}
+
+
 def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
     man = read_manifest(build_dir)
+    prefix = build_name(man)
+    files = _files(build_dir, prefix)
     target = (man.get("target") or {}).get("name", "native")
     if target != "native":
         raise NhError(f"--build {build_dir}: was cross-compiled for {target} and cannot load into this Python; "
-                      "run its main_nhmpc under qemu (python -m nhcodegen.targets run DIR) or report it with nhcodegen report --cross")
-    for needed in ("libnhmpc.a", "nhmpc_cdef.h", "nhmpc.h"):
-        if not (build_dir / needed).is_file():
-            raise NhError(f"--build {build_dir}: {needed} is missing; rebuild with nhcodegen build --force")
-    wrapped = [build_dir / f for f in ("libnhmpc.a", "nhmpc_cdef.h", "nhmpc.h", "nhmpc_runtime.h")
-               if (build_dir / f).is_file()]
-    name = f"_nhmpc_{content_digest(wrapped)[:16]}"
+                      f"run its main_{prefix} under qemu (python -m nhcodegen.targets run DIR) or report it with nhcodegen report --cross")
+    for role in ("library", "cdef", "header"):
+        if not files[role].is_file():
+            raise NhError(f"--build {build_dir}: {files[role].name} is missing; rebuild with nhcodegen build --force")
+    wrapped = [files[r] for r in ("library", "runtime", "cdef", "header")] + [build_dir / "nhmpc_runtime.h"]
+    archives = [str(f) for f in (files["library"], files["runtime"]) if f.is_file()]
+    name = f"_{prefix}_{content_digest([f for f in wrapped if f.is_file()])[:16]}"
     if name in sys.modules:
         return sys.modules[name]
     cache = _module_cache(build_dir)
@@ -136,9 +154,9 @@ def compile_module(build_dir: str | Path):
         import cffi
 
         ffi = cffi.FFI()
-        ffi.cdef((build_dir / "nhmpc_cdef.h").read_text())
-        ffi.set_source(name, '#include "nhmpc.h"', include_dirs=[str(build_dir), *ipopt_include_dirs()],
-                       extra_objects=[str(build_dir / "libnhmpc.a")], libraries=["ipopt", "stdc++", "m"])
+        ffi.cdef(files["cdef"].read_text())
+        ffi.set_source(name, f'#include "{files["header"].name}"', include_dirs=[str(build_dir), *ipopt_include_dirs()],
+                       extra_objects=archives, libraries=["ipopt", "stdc++", "m"])
         work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
         try:
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))
@@ -149,7 +167,7 @@ def compile_module(build_dir: str | Path):
             os.replace(partial, so)
         except Exception as exc:
             raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}; "
-                          "is libnhmpc.a intact? rebuild with nhcodegen build --force") from None
+                          f"is {files['library'].name} intact? rebuild with nhcodegen build --force") from None
         finally:
             shutil.rmtree(work, ignore_errors=True)
     spec = importlib.util.spec_from_file_location(name, so)
@@ -163,6 +181,30 @@ def compile_module(build_dir: str | Path):
     return module
 
 
+class CApi:
+    """The C API of one build through its name: ``api.fn("solve")`` is ``lib.NAME_solve``,
+    ``api.const("NX")`` is ``NAME_NX``, ``api.ctype("info")`` is ``"NAME_info"``. The shared
+    runtime's own functions (``nhmpc_status_name``) keep their names."""
+
+    def __init__(self, module, name: str):
+        self.ffi, self.lib, self.name = module.ffi, module.lib, name
+
+    def fn(self, role: str):
+        return getattr(self.lib, f"{self.name}_{role}")
+
+    def has(self, role: str) -> bool:
+        return hasattr(self.lib, f"{self.name}_{role}")
+
+    def const(self, role: str) -> int:
+        return getattr(self.lib, f"{self.name.upper()}_{role}")
+
+    def ctype(self, role: str) -> str:
+        return f"{self.name}_{role}"
+
+    def status_name(self, status: int) -> str:
+        return self.ffi.string(self.lib.nhmpc_status_name(status)).decode()
+
+
 class CController:
     """The compiled C controller; ``close()`` (or ``with``) frees the handle deterministically."""
 
@@ -173,31 +215,32 @@ class CController:
         self.manifest = read_manifest(self.build_dir)
         check_build(self.build_dir, self.manifest)
         self.module = compile_module(self.build_dir)
+        self.api = CApi(self.module, build_name(self.manifest))
         self.ffi, self.lib = self.module.ffi, self.module.lib
         ocp = self.manifest["ocp"]
         self.name, self.horizon, self.tail = ocp["controller"], ocp["horizon"], ocp["tail"]
-        self.nx, self.nu = self.lib.NHMPC_NX, self.lib.NHMPC_NU
+        self.nx, self.nu = self.api.const("NX"), self.api.const("NU")
         # the library's own dimensions against what the manifest claims it is
-        lib_dims = (self.lib.NHMPC_M, self.lib.NHMPC_NW, self.lib.NHMPC_NG)
+        lib_dims = (self.api.const("M"), self.api.const("NW"), self.api.const("NG"))
         man_dims = (self.horizon, ocp.get("n_w"), ocp.get("n_g"))
         if lib_dims != man_dims:
             raise NhError(f"--build {self.build_dir}: the library has (horizon, variables, constraints) = {lib_dims}, "
                           f"the manifest says {man_dims}; rebuild with nhcodegen build --force")
-        handle = self.ffi.new("nhmpc_solver **")
-        status = self.lib.nhmpc_init(handle)
+        handle = self.ffi.new(self.api.ctype("solver **"))
+        status = self.api.fn("init")(handle)
         if status != 0:
-            raise NhError(f"nhmpc_init failed with status {status} ({self.status_name(status)})")
+            raise NhError(f"{self.api.ctype('init')} failed with status {status} ({self.status_name(status)})")
         self._handle = handle[0]
         self._x = self.ffi.new("double[]", self.nx)
         self._u = self.ffi.new("double[]", self.nu)
-        self._info = self.ffi.new("nhmpc_info *")
+        self._info = self.ffi.new(self.api.ctype("info *"))
 
     def problem(self):
         """The problem this controller was built for, rebuilt from the manifest alone."""
         return build_problem(self.build_dir, self.manifest)
 
     def status_name(self, status: int) -> str:
-        return self.ffi.string(self.lib.nhmpc_status_name(status)).decode()
+        return self.api.status_name(status)
 
     @property
     def handle(self):
@@ -207,7 +250,7 @@ class CController:
 
     def close(self) -> None:
         if getattr(self, "_handle", None) is not None:
-            self.lib.nhmpc_free(self._handle)
+            self.api.fn("free")(self._handle)
             self._handle = None
 
     def __enter__(self) -> "CController":
@@ -220,10 +263,10 @@ class CController:
         self.close()
 
     def reset(self) -> None:
-        self.lib.nhmpc_reset(self.handle)
+        self.api.fn("reset")(self.handle)
 
     def set_option(self, name: str, value: float) -> int:
-        return self.lib.nhmpc_set_option(self.handle, name.encode(), float(value))
+        return self.api.fn("set_option")(self.handle, name.encode(), float(value))
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
         x = np.asarray(x, dtype=float).reshape(-1)
@@ -231,7 +274,7 @@ class CController:
             raise NhError(f"state has {x.size} values, the controller needs {self.nx}")
         self.ffi.memmove(self._x, x.tobytes(), x.nbytes)
         with _SOLVE_LOCK:
-            status = self.lib.nhmpc_solve(self.handle, self._x, self._u, self._info)
+            status = self.api.fn("solve")(self.handle, self._x, self._u, self._info)
         u = np.frombuffer(self.ffi.buffer(self._u), dtype=float).copy()
         info = self._info
         return u, SolveInfo(success=status in SUCCESS, status=self.status_name(status), iterations=int(info.iterations),
@@ -239,10 +282,10 @@ class CController:
 
     def callback_time(self) -> float:
         """Seconds the last solve spent in the generated NLP functions (the rest is IPOPT's)."""
-        if not hasattr(self.lib, "nhmpc_get_callback_time"):  # a build from before this accessor
+        if not self.api.has("get_callback_time"):  # a build from before this accessor
             return float("nan")
         seconds = self.ffi.new("double *")
-        return float(seconds[0]) if self.lib.nhmpc_get_callback_time(self.handle, seconds) == 0 else float("nan")
+        return float(seconds[0]) if self.api.fn("get_callback_time")(self.handle, seconds) == 0 else float("nan")
 
     def set_lazy_tail_rows(self, on: bool) -> int:
         """Lazy tail bounds on or off (the option lazy_tail_rows of controllers with tail rows)."""
@@ -253,9 +296,9 @@ class CController:
 
     def predicted(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(states incl. the network tail, inputs) of the last successful solve."""
-        xs = self.ffi.new("double[]", self.lib.NHMPC_N_STATES * self.nx)
-        us = self.ffi.new("double[]", self.lib.NHMPC_M * self.nu)
-        if self.lib.nhmpc_get_trajectory(self.handle, xs, us) != 0:
+        xs = self.ffi.new("double[]", self.api.const("N_STATES") * self.nx)
+        us = self.ffi.new("double[]", self.api.const("M") * self.nu)
+        if self.api.fn("get_trajectory")(self.handle, xs, us) != 0:
             return None
         return (np.frombuffer(self.ffi.buffer(xs), dtype=float).reshape(-1, self.nx).copy(),
                 np.frombuffer(self.ffi.buffer(us), dtype=float).reshape(-1, self.nu).copy())

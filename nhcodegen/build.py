@@ -27,14 +27,14 @@ from .problem import as_problem, check_network_problem
 
 def artifacts(name: str = codegen.DEFAULT_NAME) -> tuple[str, ...]:
     files = codegen.output_files(name)
-    return (files["library"], files["main"])
+    return (files["library"], files["runtime_library"], files["main"])
 
 
 
 
 def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
-    """The link line of a build as a pkg-config file (``pkg-config --cflags --libs DIR/nhmpc.pc``):
-    the controller, IPOPT, the C++ runtime of the IPOPT adapter and libm; for a cross build
+    """The link line of a build as a pkg-config file (``pkg-config --cflags --libs DIR/NAME.pc``):
+    the controller, the shared runtime (two controllers' identical copies link as one), IPOPT, the C++ runtime of the IPOPT adapter and libm; for a cross build
     also the sysroot and the -rpath-link that lets the linker find IPOPT's own libraries.
     Paths are relative to the file itself (``${pcfiledir}``): the build directory can move."""
     name = settings.name
@@ -45,14 +45,14 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
             "prefix=${pcfiledir}"]
     if settings.target == "native":
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin")
-        cflags, libs = f"-I${{prefix}} -I{include}", f"${{prefix}}/{files['library']} -lipopt -lstdc++ -lm"
+        cflags, libs = f"-I${{prefix}} -I{include}", f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm"
     else:
         target = targets.get(settings.target)
         head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
         head.append(f"sysroot={targets.sysroot()}")
         libdirs = ":".join(f"${{sysroot}}{d}" for d in ("/usr/lib", f"/usr/lib/{target.triple}", f"/lib/{target.triple}"))
         cflags = "-I${prefix} --sysroot=${sysroot} -I${sysroot}/usr/include/coin"
-        libs = f"${{prefix}}/{files['library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
     return "\n".join([*head, "", f"Name: {name}", f"Description: nhcodegen controller for problem {problem_name}",
                       f"Version: {codegen.__version__}", f"Cflags: {cflags}", f"Libs: {libs}", ""])
 

@@ -66,6 +66,7 @@ def runtime_defaults(ocp: OCP) -> dict[str, float]:
     own, _ = kkt_solver_choice(ocp)
     return {**options.defaults(ocp.has_tail_rows), **({} if own else {"linear_solver_mumps": 1})}
 DEFAULT_NAME = "nhmpc"  # the controller's name: prefix of its C symbols, macros, files and CMake targets
+RUNTIME_LIBRARY = "libnhmpc_runtime.a"  # the shared runtime, the same in every build: any number of controllers link it
 _NAME = re.compile(r"[a-z_][a-z0-9_]*")
 # template -> output file ("{}" is the controller's name); the table is the whole rendering step
 TEMPLATE_MAP = {
@@ -90,7 +91,7 @@ def output_files(name: str) -> dict[str, str]:
     """The files a controller called ``name`` consists of, by role."""
     return {"header": f"{name}.h", "source": f"{name}.c", "cdef": f"{name}_cdef.h",
             "functions": f"{name}_functions.c", "functions_header": f"{name}_functions.h",
-            "library": f"lib{name}.a", "main": f"main_{name}", "pkg_config": f"{name}.pc"}
+            "library": f"lib{name}.a", "runtime_library": RUNTIME_LIBRARY, "main": f"main_{name}", "pkg_config": f"{name}.pc"}
 NETWORK_FILE = "network.npz"  # the build's own copy of its network: the build directory is self-contained
 RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_kkt.h", "nhmpc_kkt.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
 CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")

@@ -38,6 +38,17 @@ def code_size(binary: Path) -> dict[str, int]:
     return targets.code_size(binary)
 
 
+def _program(build_dir: Path) -> Path:
+    """The build's standalone closed loop, main_NAME."""
+    return Path(build_dir) / f"main_{_name(build_dir)}"
+
+
+def _name(build_dir: Path) -> str:
+    from .bind import build_name, read_manifest
+
+    return build_name(read_manifest(Path(build_dir)))
+
+
 def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
     """Peak heap and stack of the generated closed loop, from valgrind's massif (--stacks=yes)."""
     if shutil.which("valgrind") is None:
@@ -45,7 +56,7 @@ def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "massif.out"
         proc = subprocess.run(["valgrind", "--tool=massif", "--stacks=yes", f"--massif-out-file={out}",
-                               str(build_dir / "main_nhmpc"), str(steps)], capture_output=True, text=True, timeout=900)
+                               str(_program(build_dir)), str(steps)], capture_output=True, text=True, timeout=900)
         if proc.returncode not in (0, 1) or not out.is_file():
             return {"available": False, "reason": "massif run failed"}
         heap = stack = total = 0
@@ -55,7 +66,7 @@ def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
             s = int(re.search(r"mem_stacks_B=(\d+)", snap).group(1))
             heap, stack, total = max(heap, h + e), max(stack, s), max(total, h + e + s)
     return {"available": True, "steps": steps, "peak_heap_bytes": heap, "peak_stack_bytes": stack, "peak_total_bytes": total,
-            "note": "whole process running main_nhmpc: IPOPT (and its linear solver) allocate per solve; the controller handle is allocated once"}
+            "note": "whole process running main_NAME: IPOPT (and its linear solver) allocate per solve; the controller handle is allocated once"}
 
 
 def _summary_lines(stdout: str) -> dict[str, str]:
@@ -63,12 +74,13 @@ def _summary_lines(stdout: str) -> dict[str, str]:
 
 
 def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, Any]:
-    """Run a cross build's main_nhmpc under qemu beside the native one: same closed loop?"""
+    """Run a cross build's main_NAME under qemu beside the native one: same closed loop?"""
     from . import targets
 
-    native = _summary_lines(subprocess.run([str(native_dir / "main_nhmpc"), str(steps)], capture_output=True, text=True).stdout)
+    native = _summary_lines(subprocess.run([str(_program(native_dir)), str(steps)], capture_output=True, text=True).stdout)
+    name = _name(cross_dir)
     t0 = time.perf_counter()
-    emulated = _summary_lines(targets.run_under_qemu(cross_dir, [str(steps)]))
+    emulated = _summary_lines(targets.run_under_qemu(cross_dir, [str(steps)], program=f"main_{name}"))
     seconds = time.perf_counter() - t0
     cost_n, cost_e = float(native["cost"]), float(emulated["cost"])
     return {"build": str(cross_dir), "target": "aarch64-linux-gnu", "steps": steps,
@@ -76,9 +88,10 @@ def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, An
             "feasible_native": native["feasible"] == "1", "feasible_qemu": emulated["feasible"] == "1",
             "final_state_qemu": [float(v) for v in emulated["final_state"].split()],
             "qemu_wall_s": seconds, "qemu_mean_solve_ms": float(emulated["mean_solve_ms"]),
-            "sizes": {"libnhmpc_a_bytes": (cross_dir / "libnhmpc.a").stat().st_size,
-                      "libnhmpc_a": targets.code_size(cross_dir / "libnhmpc.a"),
-                      "main_nhmpc": targets.code_size(cross_dir / "main_nhmpc")},
+            # the keys keep the default name's spelling whatever the build's name
+            "sizes": {"libnhmpc_a_bytes": (cross_dir / f"lib{name}.a").stat().st_size,
+                      "libnhmpc_a": targets.code_size(cross_dir / f"lib{name}.a"),
+                      "main_nhmpc": targets.code_size(cross_dir / f"main_{name}")},
             "note": "times under qemu user-mode emulation on this x86 machine are not target timings"}
 
 
@@ -137,7 +150,7 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     c_ms, py_ms = ls.c_time * 1e3, ls.py_time * 1e3
     ratio = py_ms / c_ms
     ts_ms = problem.ts * 1e3
-    lib = build_dir / "libnhmpc.a"
+    lib, runtime = build_dir / f"lib{_name(build_dir)}.a", build_dir / "libnhmpc_runtime.a"
     result: dict[str, Any] = {
         "build": str(build_dir), "controller": man["ocp"]["controller"], "horizon": man["ocp"]["horizon"],
         "tail": man["ocp"]["tail"], "target": man["settings"].get("target", "native"), "steps": int(len(c_ms)),
@@ -148,7 +161,8 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
                        "equal_fraction": float(np.mean(ls.c_iter == ls.py_iter))},
         "deadline": {"ts_ms": ts_ms, "margin_at_max_ms": ts_ms - float(c_ms.max()), "margin_at_p99_ms": ts_ms - float(np.percentile(c_ms, 99)),
                      "steps_over_ts": int((c_ms > ts_ms).sum()), "steps_over_quarter_ts": int((c_ms > ts_ms / 4).sum())},
-        "sizes": {"libnhmpc_a_bytes": lib.stat().st_size, "main_nhmpc": code_size(build_dir / "main_nhmpc")},
+        "sizes": {"libnhmpc_a_bytes": lib.stat().st_size, "main_nhmpc": code_size(_program(build_dir)),
+                  "runtime_a_bytes": runtime.stat().st_size if runtime.is_file() else 0},
         "memory": memory_of_solves(build_dir),
         "machine": machine.describe(), "c_flags": man.get("c_flags"), "cxx_flags": man.get("cxx_flags"),
         "timing_note": "C times are measured inside nhmpc_solve (wall clock); Python times around casadi's nlpsol call. "

@@ -12,6 +12,7 @@ The sysroot is ``$NHMPC_SYSROOT``, by default ``${XDG_CACHE_HOME:-~/.cache}/nhco
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import subprocess
@@ -164,12 +165,19 @@ def code_size(path: str | Path) -> dict[str, int]:
     return total
 
 
-def run_under_qemu(build_dir: str | Path, args: list[str] | tuple = (), *, program: str = "main_nhmpc",
+def run_under_qemu(build_dir: str | Path, args: list[str] | tuple = (), *, program: str | None = None,
                    timeout: float | None = 600) -> str:
     """Run an arm64 program of a build directory under ``qemu-aarch64 -L SYSROOT``; its stdout.
+    The program is by default the build's main_NAME (NAME from its manifest; nhmpc before --name).
 
-    ``main_nhmpc`` exits 1 when the closed loop turns infeasible (its summary still printed),
+    ``main_NAME`` exits 1 when the closed loop turns infeasible (its summary still printed),
     so 0 and 1 both return; anything else (a crash, a missing library) raises NhError."""
+    if program is None:
+        try:
+            name = json.loads((Path(build_dir) / "manifest.json").read_text()).get("name", "nhmpc")
+        except (OSError, ValueError):
+            name = "nhmpc"
+        program = f"main_{name}"
     exe = Path(build_dir) / program
     if not exe.is_file():
         raise NhError(f"{exe}: not found; build it with nhcodegen build --target aarch64-linux-gnu")

@@ -52,16 +52,16 @@ def test_missing_sysroot_is_a_one_line_error(tmp_path, monkeypatch):
 
 def test_cross_build_is_aarch64_and_records_its_target(builds):
     a64, native = builds[TARGET], builds["native"]
-    for name in ("libnhmpc.a", "main_nhmpc"):
+    for name in ("libnhmpc.a", "libnhmpc_runtime.a", "main_nhmpc"):
         assert targets.elf_machine(a64 / name) == targets.EM_AARCH64, name
         assert targets.elf_machine(native / name) != targets.EM_AARCH64, name
     assert (a64 / "main_nhmpc").read_bytes()[18:20] == (183).to_bytes(2, "little")  # e_machine, straight from the header
     man = json.loads((a64 / "manifest.json").read_text())
     assert man["settings"]["target"] == TARGET and man["target"]["name"] == TARGET
-    assert man["target"]["triple"] == TARGET and set(man["artifacts"]) == {"libnhmpc.a", "main_nhmpc"}
+    assert man["target"]["triple"] == TARGET and set(man["artifacts"]) == {"libnhmpc.a", "libnhmpc_runtime.a", "main_nhmpc"}
     assert json.loads((native / "manifest.json").read_text())["target"]["name"] == "native"
     assert man["input_hash"] != json.loads((native / "manifest.json").read_text())["input_hash"]
-    for name in ("libnhmpc.a", "main_nhmpc"):
+    for name in ("libnhmpc.a", "libnhmpc_runtime.a", "main_nhmpc"):
         sizes = targets.code_size(a64 / name)
         assert set(sizes) == {"text", "data", "bss"} and sizes["text"] > 10_000, (name, sizes)
 

@@ -169,7 +169,7 @@ def test_emitters():
 
 # ---- the real build (CMake), with the shipped network -------------------------------
 def test_build_produces_the_files(nh_build):
-    for name in ("libnhmpc.a", "nhmpc.h", "nhmpc_cdef.h", "manifest.json", "main_nhmpc.c", "CMakeLists.txt",
+    for name in ("libnhmpc.a", "libnhmpc_runtime.a", "nhmpc.pc", "nhmpc.h", "nhmpc_cdef.h", "manifest.json", "main_nhmpc.c", "CMakeLists.txt",
                  "nhmpc_functions.c", "main_nhmpc"):
         assert (nh_build / name).is_file(), name
     man = json.loads((nh_build / "manifest.json").read_text())

@@ -74,6 +74,6 @@ def test_two_threads_in_c_equal_sequential(nh_build, tmp_path):
     src.write_text(C_THREADS)
     exe = tmp_path / "threads"
     subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I", str(nh_build), "-I", "/usr/include/coin",
-                    str(src), str(nh_build / "libnhmpc.a"), "-lipopt", "-lstdc++", "-lm", "-pthread", "-o", str(exe)], check=True)
+                    str(src), str(nh_build / "libnhmpc.a"), str(nh_build / "libnhmpc_runtime.a"), "-lipopt", "-lstdc++", "-lm", "-pthread", "-o", str(exe)], check=True)
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0 and "IDENTICAL" in proc.stdout, proc.stdout + proc.stderr

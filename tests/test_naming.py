@@ -51,3 +51,24 @@ def test_bad_name_is_one_line_error(tmp_path, bad):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "--name" in lines[0], proc.stderr
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_named_build_loads_in_python_and_verifies(named_build, short_build):
+    """The binding reaches a named build's C functions through its name: the same controller as
+    the default-named build of the same settings, step for step; verify passes on it."""
+    import numpy as np
+
+    from nhcodegen.bind import CController
+
+    x = np.array([0.0, np.pi, 0.0, 0.0])
+    with CController(named_build) as named, CController(short_build) as default:
+        assert named.api.name == "swing" and default.api.name == "nhmpc"
+        for _ in range(5):
+            (u1, i1), (u2, i2) = named(x), default(x)
+            assert i1.success and i1.status == i2.status and i1.iterations == i2.iterations
+            assert np.array_equal(u1, u2)
+            x = x + 0.01 * np.array([0.0, -1.0, 0.0, 0.0])
+        assert np.array_equal(named.predicted()[0], default.predicted()[0])
+        assert named.set_option("max_iter", 50) == 0 and named.set_option("no_such_option", 1) != 0
+    proc = run_cli("verify", named_build, "--steps", 40)
+    assert proc.returncode == 0, proc.stdout[-800:] + proc.stderr

@@ -1,5 +1,6 @@
-# Firmware example: links a generated controller's libnhmpc.a, IPOPT, the C++ runtime IPOPT
-# itself needs (the IPOPT adapter inside libnhmpc.a is C++ behind a C API) and libm; nothing else.
+# Firmware example: links a generated controller's libnhmpc.a, the shared runtime libnhmpc_runtime.a,
+# IPOPT, the C++ runtime IPOPT itself needs (the runtime's IPOPT adapter is C++ behind a C API) and libm;
+# nothing else.
 #   cmake -S examples/firmware -B build/fw -DNHMPC_BUILD_DIR=/path/to/build && cmake --build build/fw
 cmake_minimum_required(VERSION 3.13)
 project(nhmpc_firmware_example C)
@@ -11,7 +12,7 @@ if(NOT TARGET nhmpc)
     add_library(nhmpc STATIC IMPORTED)
     set_target_properties(nhmpc PROPERTIES IMPORTED_LOCATION "${NHMPC_BUILD_DIR}/libnhmpc.a"
         INTERFACE_INCLUDE_DIRECTORIES "${NHMPC_BUILD_DIR};/usr/include/coin"
-        INTERFACE_LINK_LIBRARIES "ipopt;stdc++;m")
+        INTERFACE_LINK_LIBRARIES "${NHMPC_BUILD_DIR}/libnhmpc_runtime.a;ipopt;stdc++;m")
 endif()
 add_executable(firmware_pendulum firmware_pendulum.c)
 set_target_properties(firmware_pendulum PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
