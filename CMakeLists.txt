@@ -6,8 +6,10 @@ project(nhcodegen C CXX)
 enable_testing()
 
 set(NHMPC_C_FLAGS -O2 -Wall -Wextra -Werror -pedantic)
+# IPOPT's compile flags from its pkg-config file; its link line is -lipopt alone (Debian's ipopt.pc
+# lists IPOPT's private dependencies, e.g. -llapack, whose development links need not be installed)
 find_package(PkgConfig REQUIRED)
-pkg_check_modules(IPOPT REQUIRED IMPORTED_TARGET ipopt)
+pkg_check_modules(IPOPT REQUIRED ipopt)
 
 # the runtime every generated controller links (a generated tree added below reuses this target)
 add_library(nhmpc_runtime STATIC c_runtime/nhmpc_runtime.c c_runtime/nhmpc_kkt.c c_runtime/nhmpc_ipopt.cpp)
@@ -15,7 +17,9 @@ set_target_properties(nhmpc_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED
     CXX_STANDARD 11 CXX_STANDARD_REQUIRED ON CXX_EXTENSIONS OFF)
 target_compile_options(nhmpc_runtime PRIVATE $<$<COMPILE_LANGUAGE:C>:${NHMPC_C_FLAGS}> $<$<COMPILE_LANGUAGE:CXX>:-O2 -Wall -Wextra -Werror -pedantic>)
 target_include_directories(nhmpc_runtime PUBLIC c_runtime)
-target_link_libraries(nhmpc_runtime PUBLIC PkgConfig::IPOPT stdc++ m)
+target_include_directories(nhmpc_runtime SYSTEM PUBLIC ${IPOPT_INCLUDE_DIRS})
+target_compile_options(nhmpc_runtime PUBLIC ${IPOPT_CFLAGS_OTHER})
+target_link_libraries(nhmpc_runtime PUBLIC ipopt stdc++ m)
 
 add_executable(test_runtime tests/c/test_runtime.c)
 set_target_properties(test_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
