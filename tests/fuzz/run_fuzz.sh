@@ -49,9 +49,7 @@ mkdir -p "$OUT/obj" "$OUT/artifacts" || exit 2
 OUT="$(cd "$OUT" && pwd)"
 CORPUS="${1:-$OUT/corpus}"
 mkdir -p "$CORPUS" || exit 2
-for f in nhmpc.c nhmpc_functions.c nhmpc.h nhmpc_functions.h; do
-    [ -f "$BUILD/$f" ] || { echo "run_fuzz: $BUILD/$f missing (not an nhcodegen build directory?)" >&2; exit 2; }
-done
+[ -f "$BUILD/manifest.json" ] || { echo "run_fuzz: $BUILD/manifest.json missing (not an nhcodegen build directory?)" >&2; exit 2; }
 command -v "$CLANG" >/dev/null || { echo "run_fuzz: $CLANG not found (apt-get install clang libclang-rt-14-dev)" >&2; exit 2; }
 
 # ---- compile (every object is rebuilt when its source is newer) -----------------------

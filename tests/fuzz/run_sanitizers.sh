@@ -26,7 +26,7 @@ CC="${CC:-gcc}"
 CXX="${CXX:-g++}"
 mkdir -p "$OUT/obj" || exit 2
 OUT="$(cd "$OUT" && pwd)"
-[ -f "$BUILD/nhmpc.h" ] || { echo "run_sanitizers: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
+[ -f "$BUILD/manifest.json" ] || { echo "run_sanitizers: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
 
 SAN=(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined -g)
 FLAGS=("${SAN[@]}" -I "$BUILD" -I /usr/include/coin)

@@ -28,7 +28,7 @@ CC="${CC:-gcc}"
 CXX="${CXX:-g++}"
 mkdir -p "$OUT/obj" || exit 2
 OUT="$(cd "$OUT" && pwd)"
-[ -f "$BUILD/nhmpc.h" ] || { echo "run_valgrind: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
+[ -f "$BUILD/manifest.json" ] || { echo "run_valgrind: $BUILD is not an nhcodegen build directory" >&2; exit 2; }
 command -v valgrind >/dev/null || { echo "run_valgrind: valgrind not found (apt-get install valgrind)" >&2; exit 2; }
 
 FLAGS=(-g -I "$BUILD" -I /usr/include/coin)
