@@ -37,6 +37,10 @@ set(CMAKE_AR "${NHMPC_TARGET_TRIPLE}-ar" CACHE FILEPATH "archiver")
 set(CMAKE_RANLIB "${NHMPC_TARGET_TRIPLE}-ranlib" CACHE FILEPATH "ranlib")
 
 set(CMAKE_SYSROOT "${NHMPC_SYSROOT}")
+# pkg-config reads the target's .pc files (IPOPT's in /usr/lib/pkgconfig) and prefixes their paths
+set(ENV{PKG_CONFIG_SYSROOT_DIR} "${NHMPC_SYSROOT}")
+set(ENV{PKG_CONFIG_LIBDIR} "${NHMPC_SYSROOT}/usr/lib/pkgconfig:${NHMPC_SYSROOT}/usr/lib/${NHMPC_TARGET_TRIPLE}/pkgconfig:${NHMPC_SYSROOT}/usr/share/pkgconfig")
+set(ENV{PKG_CONFIG_PATH} "")
 set(CMAKE_FIND_ROOT_PATH "${NHMPC_SYSROOT}")
 set(CMAKE_FIND_ROOT_PATH_MODE_PROGRAM NEVER)
 set(CMAKE_FIND_ROOT_PATH_MODE_LIBRARY ONLY)

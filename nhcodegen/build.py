@@ -43,9 +43,14 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
             f"{problem_name}, target {settings.target}",
             f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{files['pkg_config']}) -o app",
             "prefix=${pcfiledir}"]
+    requires = []
     if settings.target == "native":
-        include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin")
-        cflags, libs = f"-I${{prefix}} -I{include}", f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm"
+        # IPOPT's include directory from its own ipopt.pc (Requires.private: its Cflags, not its
+        # private link dependencies); -lipopt alone links it. NHMPC_IPOPT_INCLUDE_DIR overrides.
+        include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR")
+        cflags = "-I${prefix}" + (f" -I{include}" if include else "")
+        requires = [] if include else ["Requires.private: ipopt"]
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm"
     else:
         target = targets.get(settings.target)
         head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
@@ -54,7 +59,7 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
         cflags = "-I${prefix} --sysroot=${sysroot} -I${sysroot}/usr/include/coin"
         libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
     return "\n".join([*head, "", f"Name: {name}", f"Description: nhcodegen controller for problem {problem_name}",
-                      f"Version: {codegen.__version__}", f"Cflags: {cflags}", f"Libs: {libs}", ""])
+                      f"Version: {codegen.__version__}", *requires, f"Cflags: {cflags}", f"Libs: {libs}", ""])
 
 
 def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:

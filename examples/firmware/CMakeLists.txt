@@ -9,9 +9,12 @@ if(NOT TARGET nhmpc)
     if(NOT EXISTS "${NHMPC_BUILD_DIR}/libnhmpc.a")
         message(FATAL_ERROR "set NHMPC_BUILD_DIR to a directory made by nhcodegen build (no libnhmpc.a in '${NHMPC_BUILD_DIR}')")
     endif()
+    # IPOPT's include directory from its pkg-config file; -lipopt alone links it
+    find_package(PkgConfig REQUIRED)
+    pkg_check_modules(IPOPT REQUIRED ipopt)
     add_library(nhmpc STATIC IMPORTED)
     set_target_properties(nhmpc PROPERTIES IMPORTED_LOCATION "${NHMPC_BUILD_DIR}/libnhmpc.a"
-        INTERFACE_INCLUDE_DIRECTORIES "${NHMPC_BUILD_DIR};/usr/include/coin"
+        INTERFACE_INCLUDE_DIRECTORIES "${NHMPC_BUILD_DIR};${IPOPT_INCLUDE_DIRS}"
         INTERFACE_LINK_LIBRARIES "${NHMPC_BUILD_DIR}/libnhmpc_runtime.a;ipopt;stdc++;m")
 endif()
 add_executable(firmware_pendulum firmware_pendulum.c)
