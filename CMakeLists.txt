@@ -16,10 +16,24 @@ add_library(nhmpc_runtime STATIC c_runtime/nhmpc_runtime.c c_runtime/nhmpc_kkt.c
 set_target_properties(nhmpc_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF POSITION_INDEPENDENT_CODE ON
     CXX_STANDARD 11 CXX_STANDARD_REQUIRED ON CXX_EXTENSIONS OFF)
 target_compile_options(nhmpc_runtime PRIVATE $<$<COMPILE_LANGUAGE:C>:${NHMPC_C_FLAGS}> $<$<COMPILE_LANGUAGE:CXX>:-O2 -Wall -Wextra -Werror -pedantic>)
-target_include_directories(nhmpc_runtime PUBLIC c_runtime)
+include(GNUInstallDirs)
+target_include_directories(nhmpc_runtime PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/c_runtime>
+    $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/nhmpc>)
 target_include_directories(nhmpc_runtime SYSTEM PUBLIC ${IPOPT_INCLUDE_DIRS})
 target_compile_options(nhmpc_runtime PUBLIC ${IPOPT_CFLAGS_OTHER})
 target_link_libraries(nhmpc_runtime PUBLIC ipopt stdc++ m)
+
+# `cmake --install` puts the runtime, its headers and a CMake package there: firmware says
+# find_package(nhmpc) and links nhmpc::runtime; a generated tree added after it reuses that runtime
+set_target_properties(nhmpc_runtime PROPERTIES EXPORT_NAME runtime)
+install(TARGETS nhmpc_runtime EXPORT nhmpcTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(FILES c_runtime/nhmpc_runtime.h c_runtime/nhmpc_ipopt.h c_runtime/nhmpc_kkt.h
+    DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/nhmpc)
+install(EXPORT nhmpcTargets NAMESPACE nhmpc:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/nhmpc)
+include(CMakePackageConfigHelpers)
+configure_package_config_file(cmake/nhmpcConfig.cmake.in ${CMAKE_CURRENT_BINARY_DIR}/nhmpcConfig.cmake
+    INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/nhmpc)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/nhmpcConfig.cmake DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/nhmpc)
 
 add_executable(test_runtime tests/c/test_runtime.c)
 set_target_properties(test_runtime PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
