@@ -92,6 +92,18 @@ def cmake_build(src: Path, build_dir: Path, log: Path, extra: list[str] | None =
     _run(["cmake", "--build", str(build_dir), "--parallel", jobs], src, log)
 
 
+# CMake splits lists at ';', its generated Makefiles treat '#' as a comment and '|', '"', '\\',
+# '$' or a backtick as shell syntax: such a directory fails late inside make, so it is refused here
+UNSAFE_PATH_CHARS = ';"#|\\$`\'\n'
+
+
+def check_output_path(out_dir: Path) -> None:
+    bad = sorted({c for c in str(out_dir) if c in UNSAFE_PATH_CHARS})
+    if bad:
+        shown = " ".join(repr(c) for c in bad)
+        raise NhError(f"-o {out_dir}: the path contains {shown}, which CMake and make cannot handle; choose a path without them")
+
+
 def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSettings, out: Path,
                      digest: str) -> dict[str, Any]:
     exported = codegen.export_functions(ocp, out)
@@ -106,6 +118,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
     """Build a controller into ``out_dir``; returns a summary (``skipped`` when up to date)."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir).absolute()  # CMake runs in other directories: no relative paths
+    check_output_path(out_dir)
     ocp, network = resolve(settings)
     digest = codegen.input_hash(ocp, settings, network)
     manifest_path = out_dir / "manifest.json"
@@ -144,7 +157,8 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         # swap in the finished tree: the old one is removed only once the new one is in place
         backup = None
         if out_dir.exists():
-            backup = out_dir.with_name(f".{out_dir.name}.old.{os.getpid()}")
+            # a fresh empty directory (never a stale one left by a killed run): rename replaces it
+            backup = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=out_dir.parent))
             os.replace(out_dir, backup)
         os.replace(tmp, out_dir)
         if backup is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -181,6 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, so that every ``finally`` cleans up."""
+
+
+def _terminated(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not interrupt the cleanup
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
@@ -189,14 +199,37 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     args.argv = argv
+    signal.signal(signal.SIGTERM, _terminated)  # SIGTERM unwinds like Ctrl-C: cleanup handlers run
     try:
+        check_sizes(args)
         return COMMANDS[args.command](args)
     except NhError as exc:
         print(f"nhcodegen {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except Terminated:
+        print(f"nhcodegen {args.command}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"nhcodegen {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def check_sizes(args: argparse.Namespace) -> None:
+    """Every size flag within its bounds (nhcodegen/limits.py) before any work starts."""
+    from . import limits
+
+    for size in limits.LIMITS:
+        value = getattr(args, size, None)
+        if isinstance(value, int) and not isinstance(value, bool):
+            limits.check(size, value)
+    if isinstance(getattr(args, "hidden", None), str):
+        try:
+            hidden = [int(h) for h in args.hidden.split(",")]
+        except ValueError:
+            raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
+        limits.check("layers", len(hidden), f"--hidden {args.hidden}: layers")
+        for h in hidden:
+            limits.check("hidden", h, f"--hidden {args.hidden}: width")
 
 
 # ---------------------------------------------------------------------------- commands
@@ -212,10 +245,10 @@ def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int
         tail = problem.horizon - horizon if net_based else 0
     else:
         tail = args.tail
-    if horizon < 1:
-        raise NhError(f"--horizon {horizon}: must be a positive integer")
-    if tail < 0:
-        raise NhError(f"--tail {tail}: must be non-negative")
+    from . import limits
+
+    limits.check("horizon", horizon)  # also the problem's defaults: a model file can ask for any size
+    limits.check("tail", tail)
     return ctrl, horizon, tail
 
 
@@ -249,6 +282,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     steps = problem.steps if args.steps is None else args.steps
     if steps < 1:
         raise NhError(f"--steps {steps}: must be a positive integer")
+    if args.plot:  # refused before the run, not after it
+        from .files import check_new_file
+        from .plots import FORMATS
+
+        check_new_file(Path(args.plot), "--plot")
+        if Path(args.plot).suffix.lower() not in FORMATS:
+            raise NhError(f"--plot {args.plot}: choose a file name ending in {', '.join(FORMATS)}")
     result = run_closed_loop(problem, controller, steps=steps, progress=_progress(args))
     summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)
     if summary["steps_taken"] == 0:

@@ -175,6 +175,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
     spec.check(problem)
     if engine not in ENGINES:
         raise NhError(f"--engine {engine}: choose one of {', '.join(ENGINES)}")
+    if Path(out).is_dir():  # found now, not after every sample is generated
+        raise NhError(f"-o {out}: is a directory; give the name of the .npz file to write")
     ensure_writable_dir(Path(out).parent, "-o")
     engine_build = str(build_c_engine(spec, problem)) if engine == "c" else None
     workers = workers or os.cpu_count() or 1

@@ -51,6 +51,26 @@ def ensure_writable_dir(directory: Path, what: str) -> None:
         raise NhError(f"{what} {directory}: not writable; choose a writable location")
 
 
+def check_new_file(path: Path, what: str) -> None:
+    """Fail before any work when ``path`` could not be written later: no directory in its
+    place, and its nearest existing ancestor a directory that takes a file (probed by writing
+    one: root ignores permission bits, a read-only mount does not)."""
+    path = Path(path)
+    if path.is_dir():
+        raise NhError(f"{what} {path}: is a directory; give a file name")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise NhError(f"{what} {path}: {parent} is a file, not a directory; choose another location")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".nhcodegen-probe.", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise NhError(f"{what} {path}: cannot write in {parent} ({exc.strerror}); choose a writable location") from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place on success only."""

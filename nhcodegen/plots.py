@@ -7,6 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
+FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps")  # matplotlib writes these without extras
+
 
 def plot_closed_loops(results: Sequence, path: str | Path, title: str = "") -> Path:
     import matplotlib

@@ -383,6 +383,9 @@ def load_problem(spec: str | None = None) -> Problem:
         module_spec.loader.exec_module(module)
     except ProblemError:
         raise
+    except SystemExit as exc:  # exit(0) at import would end nhcodegen silently with success
+        raise ProblemError(f"--problem {spec}: importing the model file called sys.exit({exc.code!r}); "
+                           "a model file must only define problem()") from None
     except Exception as exc:
         raise ProblemError(f"--problem {spec}: importing the model file raised {type(exc).__name__}: {exc}") from None
     factory: Callable[[], Problem] | None = getattr(module, "problem", None)
@@ -392,6 +395,8 @@ def load_problem(spec: str | None = None) -> Problem:
         result = factory()
     except ProblemError:
         raise
+    except SystemExit as exc:
+        raise ProblemError(f"--problem {spec}: problem() called sys.exit({exc.code!r}); it must return nhcodegen.Problem") from None
     except Exception as exc:
         raise ProblemError(f"--problem {spec}: problem() raised {type(exc).__name__}: {exc}") from None
     if not isinstance(result, Problem):

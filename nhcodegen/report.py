@@ -22,7 +22,8 @@ import numpy as np
 from . import machine
 from .bind import CController
 from .errors import NhError
-from .files import write_text_atomic
+from .files import check_new_file, write_text_atomic
+from .limits import check as check_size
 from .verify import lockstep, python_twin
 
 
@@ -125,13 +126,10 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
         from .problem import check_same_problem
 
         check_same_problem(build_problem(build_dir, read_manifest(build_dir)), problem, f"build {build_dir}")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise NhError(f"-o {out_dir}: cannot create the report directory ({exc.strerror})") from None
+    check_new_file(out_dir / "report.json", "-o")  # refused before the run; created only once there is a report
     with CController(build_dir) as c:
         problem, py = python_twin(build_dir, c.manifest, problem)
-        steps = problem.steps if steps is None else steps
+        steps = check_size("steps", problem.steps if steps is None else steps)
         ls = lockstep(problem, py, c, steps, progress)
         man = c.manifest
     c_ms, py_ms = ls.c_time * 1e3, ls.py_time * 1e3
@@ -156,6 +154,10 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     }
     if cross is not None:
         result["cross"] = cross_section(build_dir, Path(cross), result["steps"])
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise NhError(f"-o {out_dir}: cannot create the report directory ({exc.strerror})") from None
     result["plots"] = _plots(out_dir, c_ms, py_ms, ts_ms, f"{result['controller']} ({result['horizon']}, {result['tail']})")
     write_text_atomic(out_dir / "report.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
     write_text_atomic(out_dir / "report.md", markdown(result))

@@ -38,6 +38,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import threading
@@ -235,6 +236,15 @@ class LocalRunner:
 
     def close(self) -> None:
         pass
+
+
+SCHEDULER_ADDRESS = re.compile(r"^((tcp|tls|ucx|ws|wss)://)?(\[[0-9a-fA-F:]+\]|[A-Za-z0-9._-]+):[0-9]{1,5}$")
+
+
+def check_scheduler_address(address: str) -> None:
+    """A Dask scheduler address (tcp://host:port) before any connection or output."""
+    if not SCHEDULER_ADDRESS.match(address):
+        raise NhError(f"--scheduler {address!r}: not a scheduler address; give tcp://HOST:PORT (dask scheduler prints it)")
 
 
 class DaskRunner:
@@ -1335,12 +1345,18 @@ def reproduce(out_dir: str | Path = "report", *, quick: bool = False, settings: 
     workers = workers or os.cpu_count() or 1
     phase_list = resolve_phases(phases)
     out = Path(out_dir)
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
+    missing = [str(d) for d in reuse or () if not Path(d).is_dir()]  # the defaults may be absent, a named one not
+    if missing:
+        raise NhError(f"--reuse {missing[0]}: no such directory; give a directory of earlier data sets or networks")
+    reuse_dirs = [Path(d) for d in (("data", "models") if reuse is None else reuse)]
+    runner = DaskRunner(scheduler) if scheduler else LocalRunner(workers)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
+        runner.close()
         raise NhError(f"-o {out}: cannot create the report directory ({exc.strerror})") from None
-    runner = DaskRunner(scheduler) if scheduler else LocalRunner(workers)
-    reuse_dirs = [Path(d) for d in (("data", "models") if reuse is None else reuse)]
     try:
         study = Study(settings, out, runner, workers=workers, reuse=reuse_dirs, progress=progress, command=command)
         for phase in phase_list:

@@ -42,6 +42,11 @@ def _files(tmp_path):
     (tmp_path / "badmanifest").mkdir()
     (tmp_path / "badmanifest" / "manifest.json").write_text("{broken")
     (tmp_path / "data.npz").write_bytes(b"PK\x03\x04 not really")
+    (tmp_path / "exits.py").write_text("import sys\nsys.exit(0)\n")
+    (tmp_path / "adir").mkdir()
+    for name, content in (("listmanifest", "[1, 2]"), ("nohash", json.dumps({"settings": {}, "ocp": {}, "files": {}}))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "manifest.json").write_text(content)
 
 
 CASES = [
@@ -79,6 +84,31 @@ CASES = [
     ("x_init outside the state box", ["simulate", "--problem", "{t}/init_outside.py"], "problem.x_init: x = 2 lies outside", None),
     ("datagen default tail empty", ["datagen", "--problem", "{t}/no_tail.py", "--samples", "5", "-o", "{t}/d4.npz"],
      "leaves no tail", "{t}/d4.npz"),
+    ("model file that exits", ["simulate", "--problem", "{t}/exits.py"], "called sys.exit(0)", None),
+    ("model file that exits (build)", ["build", "--problem", "{t}/exits.py", "-o", "{t}/out9"], "called sys.exit(0)", "{t}/out9"),
+    ("manifest that is a list", ["verify", "{t}/listmanifest"], "not an nhcodegen manifest", None),
+    ("manifest without input_hash", ["simulate", "--backend", "c", "--build", "{t}/nohash"], "no valid 'input_hash'", None),
+    ("report --steps 0", ["report", "{t}/nomanifest", "--steps", "0", "-o", "{t}/rep"], "--steps 0", "{t}/rep"),
+    ("robustness --steps 0", ["robustness", "--steps", "0", "-o", "{t}/rob"], "--steps 0", "{t}/rob"),
+    ("robustness --starts 0", ["robustness", "--starts", "0", "-o", "{t}/rob2"], "--starts 0", "{t}/rob2"),
+    ("plot where a file is the parent", ["simulate", "--steps", "2", "--plot", "{t}/notadir/p.png"], "is a file, not a directory", None),
+    ("plot into a directory", ["simulate", "--steps", "2", "--plot", "{t}/adir"], "is a directory", None),
+    ("plot with an unknown format", ["simulate", "--steps", "2", "--plot", "{t}/p.xyz"], "choose a file name ending in", "{t}/p.xyz"),
+    ("scheduler not a url", ["reproduce", "--quick", "--scheduler", "not a url", "-o", "{t}/rp"], "not a scheduler address", "{t}/rp"),
+    ("missing --reuse", ["reproduce", "--quick", "--reuse", "{t}/nothere", "-o", "{t}/rp2"], "--reuse", "{t}/rp2"),
+    ("train --workers 0", ["train", "--data", "{t}/data.npz", "--workers", "0", "-o", "{t}/m3"], "--workers 0", "{t}/m3"),
+    ("datagen into an existing directory", ["datagen", "--samples", "5", "--val", "1", "-o", "{t}/adir"], "is a directory", None),
+    *[(f"-o with {c!r}", ["build", "--controller", "short", "-o", f"{{t}}/a{c}b"], "CMake and make cannot handle", f"{{t}}/a{c}b")
+      for c in (";", '"', "#", "|", "\\")],
+    # sizes: each bound named with the variable that lifts it, refused before any work
+    ("simulate --horizon 1000000", ["simulate", "--horizon", "1000000"], "NHCODEGEN_MAX_HORIZON=1000000", None),
+    ("build --horizon 100000", ["build", "--controller", "baseline", "--horizon", "100000", "-o", "{t}/big"],
+     "the limit 1000", "{t}/big"),
+    ("train --hidden 100000000", ["train", "--data", "{t}/data.npz", "--hidden", "100000000", "-o", "{t}/m4"],
+     "NHCODEGEN_MAX_HIDDEN", "{t}/m4"),
+    ("datagen --samples 1e9", ["datagen", "--samples", "1000000000", "-o", "{t}/d5.npz"], "NHCODEGEN_MAX_SAMPLES", "{t}/d5.npz"),
+    ("simulate --steps 1e7", ["simulate", "--steps", "10000000"], "NHCODEGEN_MAX_STEPS", None),
+    ("robustness --starts 1e7", ["robustness", "--starts", "10000000", "-o", "{t}/rob3"], "NHCODEGEN_MAX_STARTS", "{t}/rob3"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
 ]
 
