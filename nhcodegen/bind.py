@@ -153,10 +153,11 @@ def compile_module(build_dir: str | Path):
         finally:
             shutil.rmtree(work, ignore_errors=True)
     spec = importlib.util.spec_from_file_location(name, so)
-    module = importlib.util.module_from_spec(spec)
-    try:
+    try:  # an extension module is loaded (and its symbols resolved) by module_from_spec already
+        module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     except ImportError as exc:
+        so.unlink(missing_ok=True)  # a module that cannot load is no cache entry
         raise NhError(f"--build {build_dir}: the compiled controller does not load ({str(exc).splitlines()[0]}); "
                       "rebuild with nhcodegen build --force") from None
     sys.modules[name] = module

@@ -167,3 +167,100 @@ def test_disk_full_during_datagen_write(tmp_path, monkeypatch):
     with pytest.raises(NhError, match="No space left"):
         files.savez_deterministic(tmp_path / "d.npz", {"a": np.zeros(3)})
     assert list(tmp_path.iterdir()) == []
+
+
+def _one_line_error(proc, fragment):
+    assert proc.returncode != 0, proc.stdout
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], proc.stderr
+
+
+def _rehash(build):
+    """Make the manifest agree with the files on disk: a consistent lie, not a corrupt file."""
+    import hashlib
+
+    path = build / "manifest.json"
+    man = json.loads(path.read_text())
+    for table in ("files", "artifact_digests"):
+        for name in man.get(table, {}):
+            man[table][name] = hashlib.sha256((build / name).read_bytes()).hexdigest()
+    path.write_text(json.dumps(man))
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("_cffi"))
+    return dst
+
+
+def test_damaged_builds_are_refused_in_one_line(tmp_path, short_build):
+    """Empty library under a manifest that agrees with it, another build's files under this
+    manifest, a file name with '/' in the manifest: each a one-line error from verify."""
+    empty = _copy(short_build, tmp_path / "empty")
+    (empty / "libnhmpc.a").write_bytes(b"")
+    _rehash(empty)
+    _one_line_error(run_cli("verify", empty, "--steps", "3"), "does not load")
+    assert not list((empty / "_cffi").glob("*.so")), "a module that cannot load stays in the cache"
+
+    other = tmp_path / "other"
+    run_cli("build", "--controller", "short", "--horizon", "5", "-o", other, check=True)
+    mixed = _copy(short_build, tmp_path / "mixed")
+    for f in other.iterdir():
+        if f.suffix in (".c", ".h", ".cpp", ".a"):
+            (mixed / f.name).write_bytes(f.read_bytes())
+    _rehash(mixed)
+    _one_line_error(run_cli("verify", mixed, "--steps", "3"), "the manifest says")
+    _one_line_error(run_cli("simulate", "--backend", "c", "--build", mixed, "--steps", "3"), "the manifest says")
+
+    slash = _copy(short_build, tmp_path / "slash")
+    man = json.loads((slash / "manifest.json").read_text())
+    man["files"]["../nhmpc.c"] = man["files"].pop("nhmpc.c")
+    (slash / "manifest.json").write_text(json.dumps(man))
+    _one_line_error(run_cli("verify", slash, "--steps", "3"), "invalid file name '../nhmpc.c'")
+
+
+def test_build_over_a_taken_backup_name(tmp_path):
+    """A stale .NAME.old.PID (a killed run of the same pid) neither blocks the swap nor is touched."""
+    from nhcodegen.build import build
+    from nhcodegen.codegen import BuildSettings
+    from nhcodegen.problem import load_problem
+
+    out = tmp_path / "s"
+    settings = BuildSettings("short", 4, 0, load_problem("pendulum"), None)
+    build(settings, out)
+    stale = tmp_path / f".s.old.{os.getpid()}"  # the name the swap used to take
+    stale.mkdir()
+    (stale / "f").write_text("stale")
+    result = build(settings, out, force=True)
+    assert not result["skipped"] and (out / "libnhmpc.a").is_file()
+    assert (stale / "f").read_text() == "stale"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["s", stale.name])
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only directory")
+def test_plot_into_read_only_directory_refused_before_the_run(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _one_line_error(run_cli("simulate", "--steps", "2", "--plot", ro / "p.png"), "cannot write in")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_size_limit_lifted_by_its_variable(monkeypatch):
+    from nhcodegen import limits
+
+    with pytest.raises(NhError, match="NHCODEGEN_MAX_HORIZON=2000"):
+        limits.check("horizon", 2000)
+    monkeypatch.setenv("NHCODEGEN_MAX_HORIZON", "2000")
+    assert limits.check("horizon", 2000) == 2000
+    monkeypatch.setenv("NHCODEGEN_MAX_HORIZON", "lots")
+    with pytest.raises(NhError, match="must be an integer"):
+        limits.check("horizon", 5)
+    for size, (low, high, what) in limits.LIMITS.items():
+        assert low <= high and what, size
+        with pytest.raises(NhError, match="must be"):
+            limits.check(size, low - 1)
