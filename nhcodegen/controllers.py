@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from .network import MLP
-from .ocp import OCP, x0_outside_box
+from .ocp import OCP, project_x0, x0_outside_box
 from .options import ipopt_warm_start_options
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -116,6 +116,7 @@ class PythonMPC:
             return self._fail(SolveInfo(False, "Invalid_X0", 0, 0.0))
         if x0_outside_box(self.problem, x):
             return self._fail(SolveInfo(False, "X0_Out_Of_Bounds", 0, 0.0))
+        x = project_x0(self.problem, x)
         sol, info = self.solve(x, self.warm_start_guess(x))
         w = np.asarray(sol["x"]).reshape(-1)
         if not info.success or not np.isfinite(w).all():

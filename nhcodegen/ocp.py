@@ -63,7 +63,8 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
 
 
 # x_init outside the state box by more than this (times max(1, |bound|)) is rejected
-# without a solve; less is IPOPT's own bound relaxation (bound_relax_factor 1e-8).
+# without a solve; closer it is projected onto the box (project_x0): IPOPT relaxes bounds by
+# only ~1e-8, so an unprojected x0 just outside would end infeasible after a long solve.
 X0_BOUND_TOL = 1e-6
 IPOPT_INFINITY = 1e19  # IPOPT's nlp_lower/upper_bound_inf: a bound beyond it is no bound
 
@@ -72,6 +73,11 @@ def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:
     tol_lb = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_lb))
     tol_ub = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_ub))
     return bool(np.any(x < problem.x_lb - tol_lb) or np.any(x > problem.x_ub + tol_ub))
+
+
+def project_x0(problem: Problem, x: np.ndarray) -> np.ndarray:
+    """x clipped to the state box: what is solved for an accepted x0 (as nhmpc_solve does)."""
+    return np.minimum(np.maximum(x, problem.x_lb), problem.x_ub)
 
 
 @dataclasses.dataclass(frozen=True)

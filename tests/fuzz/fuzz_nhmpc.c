@@ -21,7 +21,8 @@
  *     once used up or before any success, clipped) and compares u0_out bit for bit;
  *   - with the state box of the build (FUZZ_X_LB/FUZZ_X_UB, which run_fuzz.sh takes from
  *     manifest.json): finite x0 is rejected with NHMPC_X0_OUT_OF_BOUNDS exactly when it
- *     lies outside the box by more than NHMPC_X0_BOUND_TOL * max(1, |bound|);
+ *     lies outside the box by more than NHMPC_X0_BOUND_TOL * max(1, |bound|) (closer, it
+ *     is projected onto the box and solved: tests/test_reliability.py checks that solve);
  *   - nhmpc_set_option: a name of the build's option table (FUZZ_OPTIONS) with a value in
  *     its range is accepted, anything else refused with NHMPC_INVALID_OPTION, exactly;
  *   - nhmpc_get_trajectory: the trajectory is finite (exact-size heap buffers, so ASan
