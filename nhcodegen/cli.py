@@ -279,9 +279,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from .controllers import make_python_controller
 
         controller, _ = make_python_controller(problem, ctrl, horizon, tail, args.model, args.warm_start)
-    steps = problem.steps if args.steps is None else args.steps
-    if steps < 1:
-        raise NhError(f"--steps {steps}: must be a positive integer")
+    from . import limits
+
+    steps = limits.check("steps", problem.steps if args.steps is None else args.steps)
     if args.plot:  # refused before the run, not after it
         from .files import check_new_file
         from .plots import FORMATS
@@ -329,6 +329,10 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     tail = problem.horizon - horizon if args.tail is None else args.tail
     if args.tail is None and tail < 1:
         raise NhError(f"--horizon {horizon}: leaves no tail of the problem's N = {problem.horizon}; pass --tail")
+    from . import limits
+
+    limits.check("horizon", horizon)  # the problem's defaults too
+    limits.check("tail", tail)
     spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")

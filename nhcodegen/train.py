@@ -13,6 +13,7 @@ so two processes on two cores beat one process with two threads.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -205,6 +206,7 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
         check_same_problem(made_for, as_problem(problem), f"data file {data_path}")
     problem = made_for
     out_dir = Path(out_dir)
+    created = not out_dir.exists()
     ensure_writable_dir(out_dir, "-o")
     workers = min(seeds, workers or os.cpu_count() or 1)
     bar = None
@@ -224,6 +226,11 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     try:
         results = map_with_progress(_train_seed, [(spec, s) for s in range(seeds)], workers=workers, initializer=_init,
                                     initargs=(str(data_path),), on_message=show if bar else None)
+    except BaseException:
+        if created:  # a failed or interrupted run leaves no empty output directory
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()
+        raise
     finally:
         if bar:
             bar.close()

@@ -4,6 +4,7 @@ Each test waits for a marker (progress on stderr, a temporary directory on disk)
 for a fixed time, then signals the process and waits for it to end (bounded)."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -112,3 +113,25 @@ def test_terminated_build_leaves_nothing_and_reruns(tmp_path):
     assert proc.wait(timeout=900) == 0, (tmp_path / "stderr").read_text()
     err.close()
     assert (out / "libnhmpc.a").is_file() and [p.name for p in out.parent.iterdir()] == ["s"]
+
+
+def test_terminated_train_ends_its_workers_and_leaves_no_directory(tmp_path, small_dataset):
+    out = tmp_path / "models"
+    proc, err = _start(["train", "--data", small_dataset, "--seeds", "2", "--keep", "1", "--epochs", "100000",
+                        "--workers", "2", "--progress", "-o", out], tmp_path)
+    try:
+        _wait_for("progress", lambda: re.search(r"\| [1-9][0-9]*/", (tmp_path / "stderr").read_text()), proc)
+        workers = _children(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        err.close()
+    stderr = (tmp_path / "stderr").read_text()
+    assert rc == 143 and "Traceback" not in stderr, stderr
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [w for w in workers if _alive(w)], "workers outlived their parent"
+    assert not out.exists()
