@@ -222,6 +222,8 @@ def check_sizes(args: argparse.Namespace) -> None:
         value = getattr(args, size, None)
         if isinstance(value, int) and not isinstance(value, bool):
             limits.check(size, value)
+    if isinstance(getattr(args, "seed", None), int) and args.seed < 0:  # numpy seeds are non-negative
+        raise NhError(f"--seed {args.seed}: must be a non-negative integer")
     if isinstance(getattr(args, "hidden", None), str):
         try:
             hidden = [int(h) for h in args.hidden.split(",")]

@@ -109,6 +109,10 @@ CASES = [
     ("datagen --samples 1e9", ["datagen", "--samples", "1000000000", "-o", "{t}/d5.npz"], "NHCODEGEN_MAX_SAMPLES", "{t}/d5.npz"),
     ("simulate --steps 1e7", ["simulate", "--steps", "10000000"], "NHCODEGEN_MAX_STEPS", None),
     ("robustness --starts 1e7", ["robustness", "--starts", "10000000", "-o", "{t}/rob3"], "NHCODEGEN_MAX_STARTS", "{t}/rob3"),
+    ("negative seed", ["datagen", "--seed", "-1", "--samples", "5", "--val", "1", "-o", "{t}/d6.npz"], "--seed -1", "{t}/d6.npz"),
+    ("negative seed (robustness)", ["robustness", "--seed", "-1", "-o", "{t}/rob4"], "--seed -1", "{t}/rob4"),
+    ("train --batch-size 0", ["train", "--data", "{t}/data.npz", "--batch-size", "0", "-o", "{t}/m5"], "--batch-size 0", "{t}/m5"),
+    ("bench --steps 1e7", ["bench", "--steps", "10000000", "-o", "{t}/bench"], "NHCODEGEN_MAX_STEPS", "{t}/bench"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
 ]
 
