@@ -35,7 +35,17 @@ def _worker_start(parent: int, initializer: Callable[..., None], *initargs: Any)
     initializer(*initargs)
 
 
-def _terminate(pool: ProcessPoolExecutor) -> None:
+def _no_init(*args: Any) -> None:
+    pass
+
+
+def spawn_pool(workers: int, initializer: Callable[..., None] = _no_init, initargs: tuple = ()) -> ProcessPoolExecutor:
+    """A pool of spawned workers that die with this process (see the module docstring)."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_start,
+                               initargs=(os.getpid(), initializer, *initargs))
+
+
+def terminate(pool: ProcessPoolExecutor) -> None:
     """Stop every worker now (the pool's own shutdown would wait for the running jobs)."""
     processes = list((getattr(pool, "_processes", None) or {}).values())
     for p in processes:
@@ -64,8 +74,7 @@ def map_with_progress(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers:
     ctx = mp.get_context("spawn")
     # a plain queue handed to each worker at spawn: no manager process that could outlive us
     queue = ctx.Queue() if on_message else None
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start,
-                               initargs=(os.getpid(), initializer, *initargs, queue))
+    pool = spawn_pool(workers, initializer, (*initargs, queue))
     try:
         futures = [pool.submit(fn, job) for job in jobs]
         while not all(f.done() for f in futures):
@@ -76,13 +85,13 @@ def map_with_progress(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers:
         if queue is not None:
             _drain(queue, on_message, timeout=0.2)  # the last messages may still be in flight
     except BrokenProcessPool:
-        _terminate(pool)
+        terminate(pool)
         raise NhError("a worker process died (out of memory or killed); rerun with fewer --workers or smaller sizes") from None
     except MemoryError:
-        _terminate(pool)
+        terminate(pool)
         raise NhError("a worker process ran out of memory; rerun with fewer --workers or smaller sizes") from None
     except BaseException:
-        _terminate(pool)
+        terminate(pool)
         raise
     pool.shutdown(wait=True)
     return results

@@ -216,10 +216,11 @@ class LocalRunner:
                     on_done(i, fn(*args))
                     bar.update()
                 return
-            import multiprocessing as mp
-            from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+            from concurrent.futures import FIRST_COMPLETED, wait
 
-            with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            from .parallel import spawn_pool, terminate
+
+            with spawn_pool(min(self.workers, len(jobs))) as pool:
                 futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
                 pending = set(futures)
                 try:
@@ -229,7 +230,7 @@ class LocalRunner:
                             on_done(futures[fut], fut.result())
                             bar.update()
                 except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)  # an interrupt does not wait for the queue
+                    terminate(pool)  # an interrupt waits neither for the queue nor for the running tasks
                     raise
         finally:
             bar.close()
