@@ -20,7 +20,7 @@ import numpy as np
 from . import machine
 from .options import defaults as option_defaults
 from .bind import CController
-from .build import build
+from .build import build, check_output_path
 from .codegen import BuildSettings
 from .controllers import PythonMPC
 from .ocp import OCP, OCPSpec
@@ -112,7 +112,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
           model: str | None = None, scaling: dict[int, str] | None = None) -> dict[str, Any]:
     """The figures for any problem: NH (M, N - M) with its shipped or given network against the
     baseline N, both the problem's own horizons."""
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).absolute()
+    check_output_path(out_dir)  # the builds go beneath it: refused now, not after the first build
     problem = load_problem(problem_ref)
     N, M = problem.horizon, problem.short_horizon
     say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)

@@ -1346,6 +1346,9 @@ def reproduce(out_dir: str | Path = "report", *, quick: bool = False, settings: 
     workers = workers or os.cpu_count() or 1
     phase_list = resolve_phases(phases)
     out = Path(out_dir)
+    from .build import check_output_path
+
+    check_output_path(out.absolute())  # builds go beneath it
     if scheduler is not None:
         check_scheduler_address(scheduler)
     missing = [str(d) for d in reuse or () if not Path(d).is_dir()]  # the defaults may be absent, a named one not

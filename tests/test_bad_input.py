@@ -100,6 +100,9 @@ CASES = [
     ("datagen into an existing directory", ["datagen", "--samples", "5", "--val", "1", "-o", "{t}/adir"], "is a directory", None),
     *[(f"-o with {c!r}", ["build", "--controller", "short", "-o", f"{{t}}/a{c}b"], "CMake and make cannot handle", f"{{t}}/a{c}b")
       for c in (";", '"', "#", "|", "\\")],
+    ("robustness -o with ';'", ["robustness", "--controllers", "short", "--starts", "1", "-o", "{t}/r;b"], "CMake and make", "{t}/r;b"),
+    ("reproduce -o with '#'", ["reproduce", "--quick", "-o", "{t}/r#b"], "CMake and make", "{t}/r#b"),
+    ("bench -o with '|'", ["bench", "-o", "{t}/r|b"], "CMake and make", "{t}/r|b"),
     # sizes: each bound named with the variable that lifts it, refused before any work
     ("simulate --horizon 1000000", ["simulate", "--horizon", "1000000"], "NHCODEGEN_MAX_HORIZON=1000000", None),
     ("build --horizon 100000", ["build", "--controller", "baseline", "--horizon", "100000", "-o", "{t}/big"],
