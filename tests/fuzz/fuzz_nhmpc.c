@@ -393,6 +393,21 @@ static int solve_and_check(slot *sl, nhmpc_solver *h, const double *x0_in, int n
         FUZZ_CHECK(h != NULL && sl != NULL, "success without a handle");
         tr = nhmpc_get_trajectory(h, NULL, sl->plan);
         FUZZ_CHECK(tr == NHMPC_OK, "get_trajectory after a successful solve returned %d", tr);
+#ifdef FUZZ_X_LB
+        { /* an accepted x0 is solved as its projection onto the box: the plan starts inside it */
+            static const double lb[NHMPC_NX] = FUZZ_X_LB, ub[NHMPC_NX] = FUZZ_X_UB;
+            double *xs = (double *)malloc(sizeof(double) * NHMPC_N_STATES * NHMPC_NX);
+            FUZZ_CHECK(xs != NULL, "malloc");
+            FUZZ_CHECK(nhmpc_get_trajectory(h, xs, NULL) == NHMPC_OK, "get_trajectory(x) failed");
+            for (i = 0; i < NHMPC_NX; ++i) {
+                double slack = 1e-9 * (fabs(lb[i]) > 1.0 ? fabs(lb[i]) : 1.0);
+                double slack_ub = 1e-9 * (fabs(ub[i]) > 1.0 ? fabs(ub[i]) : 1.0);
+                FUZZ_CHECK(xs[i] >= lb[i] - slack && xs[i] <= ub[i] + slack_ub,
+                           "the plan starts at x[%d] = %.17g outside [%g, %g]", i, xs[i], lb[i], ub[i]);
+            }
+            free(xs);
+        }
+#endif
         for (i = 0; i < NHMPC_NU; ++i)
             FUZZ_CHECK(u[i] == nhmpc_clip(sl->plan[i], u_lb[i], u_ub[i]), "u0_out[%d] = %.17g is not the plan's first input %.17g",
                        i, u[i], sl->plan[i]);
