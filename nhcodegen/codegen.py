@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__, options
 from .network import MLP
-from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL
+from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL, X0_SOLVER_MARGIN
 
 C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
@@ -266,7 +266,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str) -> dict[
         "sz_arg": exported["sz_arg"], "sz_res": exported["sz_res"], "sz_iw": exported["sz_iw"], "sz_w": exported["sz_w"],
         **{k: exported[k] for k in ("step_sz_arg", "step_sz_res", "step_sz_iw", "step_sz_w")},
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
-        "x0_bound_tol": c_double(X0_BOUND_TOL), "cxx_flags": CXX_FLAGS,
+        "x0_bound_tol": c_double(X0_BOUND_TOL), "x0_solver_margin": c_double(X0_SOLVER_MARGIN), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
         "options": [{"name": o.name, "check": o.c_check("value"), "apply": o.apply, "range": o.range_text(),

@@ -63,9 +63,11 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
 
 
 # x_init outside the state box by more than this (times max(1, |bound|)) is rejected
-# without a solve; closer it is projected onto the box (project_x0): IPOPT relaxes bounds by
-# only ~1e-8, so an unprojected x0 just outside would end infeasible after a long solve.
+# without a solve; closer it is projected (project_x0) onto the box widened by
+# X0_SOLVER_MARGIN, half of IPOPT's bound relaxation (bound_relax_factor 1e-8): further out
+# the NLP is infeasible and ends after a long solve, closer the excess stays visible.
 X0_BOUND_TOL = 1e-6
+X0_SOLVER_MARGIN = 5e-9
 IPOPT_INFINITY = 1e19  # IPOPT's nlp_lower/upper_bound_inf: a bound beyond it is no bound
 
 
@@ -76,8 +78,11 @@ def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:
 
 
 def project_x0(problem: Problem, x: np.ndarray) -> np.ndarray:
-    """x clipped to the state box: what is solved for an accepted x0 (as nhmpc_solve does)."""
-    return np.minimum(np.maximum(x, problem.x_lb), problem.x_ub)
+    """An accepted x0 clipped to the box widened by X0_SOLVER_MARGIN * max(1, |bound|): what
+    is solved (as nhmpc_solve does)."""
+    lb = problem.x_lb - X0_SOLVER_MARGIN * np.maximum(1.0, np.abs(problem.x_lb))
+    ub = problem.x_ub + X0_SOLVER_MARGIN * np.maximum(1.0, np.abs(problem.x_ub))
+    return np.minimum(np.maximum(x, lb), ub)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -96,13 +96,14 @@ def test_valgrind_no_definite_or_indirect_leaks(short_build, tmp_path):
 @pytest.mark.parametrize("side", ["lower", "upper"])
 def test_x0_just_outside_the_box_is_projected_not_failed(short_build, side):
     """x0 outside a bound by less than the tolerance is solved as its projection onto the box
-    (C and Python alike); beyond the tolerance it is refused without a solve. Before the
+    widened by half of IPOPT's bound relaxation (C and Python alike); beyond the tolerance it
+    is refused without a solve. Before the
     projection, 2.5e-8 past the bound ended max_iter and 1e-7 .. 1.9e-6 ended infeasible."""
     import numpy as np
 
     from nhcodegen.bind import CController
     from nhcodegen.controllers import make_python_controller
-    from nhcodegen.ocp import X0_BOUND_TOL
+    from nhcodegen.ocp import X0_BOUND_TOL, project_x0
     from nhcodegen.problem import load_problem
 
     problem = load_problem("pendulum")
@@ -113,8 +114,8 @@ def test_x0_just_outside_the_box_is_projected_not_failed(short_build, side):
         for excess in (2.5e-8, 1e-7, 0.95 * tol, 1.05 * tol):
             x = np.array(problem.x_init, dtype=float)
             x[0] = bound + sign * excess
-            on_bound = x.copy()
-            on_bound[0] = bound
+            projected = project_x0(problem, x)
+            assert abs(projected[0] - bound) <= 1e-8 * max(1.0, abs(bound))
             py, _ = make_python_controller(problem, "short", 8, 0, None)
             ref, _ = make_python_controller(problem, "short", 8, 0, None)
             c.reset()
@@ -123,6 +124,6 @@ def test_x0_just_outside_the_box_is_projected_not_failed(short_build, side):
             if excess > tol:
                 assert info_c.status == "x0_out_of_bounds" and info_py.status == "X0_Out_Of_Bounds", (info_c, info_py)
                 continue
-            u_ref, _ = ref(on_bound)
+            u_ref, _ = ref(projected)
             assert info_c.success and info_py.success, (excess, info_c, info_py)
             assert np.allclose(u_c, u_ref, atol=1e-8) and np.allclose(u_py, u_ref, atol=1e-12), (excess, u_c, u_py, u_ref)

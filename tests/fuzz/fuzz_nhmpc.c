@@ -22,7 +22,8 @@
  *   - with the state box of the build (FUZZ_X_LB/FUZZ_X_UB, which run_fuzz.sh takes from
  *     manifest.json): finite x0 is rejected with NHMPC_X0_OUT_OF_BOUNDS exactly when it
  *     lies outside the box by more than NHMPC_X0_BOUND_TOL * max(1, |bound|) (closer, it
- *     is projected onto the box and solved: tests/test_reliability.py checks that solve);
+ *     is clipped to the box widened by NHMPC_X0_SOLVER_MARGIN and solved; the plan then
+ *     starts inside that widened box);
  *   - nhmpc_set_option: a name of the build's option table (FUZZ_OPTIONS) with a value in
  *     its range is accepted, anything else refused with NHMPC_INVALID_OPTION, exactly;
  *   - nhmpc_get_trajectory: the trajectory is finite (exact-size heap buffers, so ASan
@@ -394,14 +395,15 @@ static int solve_and_check(slot *sl, nhmpc_solver *h, const double *x0_in, int n
         tr = nhmpc_get_trajectory(h, NULL, sl->plan);
         FUZZ_CHECK(tr == NHMPC_OK, "get_trajectory after a successful solve returned %d", tr);
 #ifdef FUZZ_X_LB
-        { /* an accepted x0 is solved as its projection onto the box: the plan starts inside it */
+        { /* an accepted x0 is solved as its projection onto the box widened by the solver margin:
+           * the plan starts inside that */
             static const double lb[NHMPC_NX] = FUZZ_X_LB, ub[NHMPC_NX] = FUZZ_X_UB;
             double *xs = (double *)malloc(sizeof(double) * NHMPC_N_STATES * NHMPC_NX);
             FUZZ_CHECK(xs != NULL, "malloc");
             FUZZ_CHECK(nhmpc_get_trajectory(h, xs, NULL) == NHMPC_OK, "get_trajectory(x) failed");
             for (i = 0; i < NHMPC_NX; ++i) {
-                double slack = 1e-9 * (fabs(lb[i]) > 1.0 ? fabs(lb[i]) : 1.0);
-                double slack_ub = 1e-9 * (fabs(ub[i]) > 1.0 ? fabs(ub[i]) : 1.0);
+                double slack = (NHMPC_X0_SOLVER_MARGIN + 1e-9) * (fabs(lb[i]) > 1.0 ? fabs(lb[i]) : 1.0);
+                double slack_ub = (NHMPC_X0_SOLVER_MARGIN + 1e-9) * (fabs(ub[i]) > 1.0 ? fabs(ub[i]) : 1.0);
                 FUZZ_CHECK(xs[i] >= lb[i] - slack && xs[i] <= ub[i] + slack_ub,
                            "the plan starts at x[%d] = %.17g outside [%g, %g]", i, xs[i], lb[i], ub[i]);
             }
