@@ -38,6 +38,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import threading
@@ -213,10 +214,11 @@ class LocalRunner:
                     on_done(i, fn(*args))
                     bar.update()
                 return
-            import multiprocessing as mp
-            from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+            from concurrent.futures import FIRST_COMPLETED, wait
 
-            with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            from .parallel import spawn_pool, terminate
+
+            with spawn_pool(min(self.workers, len(jobs))) as pool:
                 futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
                 pending = set(futures)
                 try:
@@ -226,13 +228,22 @@ class LocalRunner:
                             on_done(futures[fut], fut.result())
                             bar.update()
                 except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)  # an interrupt does not wait for the queue
+                    terminate(pool)  # an interrupt waits neither for the queue nor for the running tasks
                     raise
         finally:
             bar.close()
 
     def close(self) -> None:
         pass
+
+
+SCHEDULER_ADDRESS = re.compile(r"^((tcp|tls|ucx|ws|wss)://)?(\[[0-9a-fA-F:]+\]|[A-Za-z0-9._-]+):[0-9]{1,5}$")
+
+
+def check_scheduler_address(address: str) -> None:
+    """A Dask scheduler address (tcp://host:port) before any connection or output."""
+    if not SCHEDULER_ADDRESS.match(address):
+        raise NhError(f"--scheduler {address!r}: not a scheduler address; give tcp://HOST:PORT (dask scheduler prints it)")
 
 
 class DaskRunner:
@@ -1313,12 +1324,21 @@ def reproduce(out_dir: str | Path = "report", *, quick: bool = False, settings: 
     workers = workers or os.cpu_count() or 1
     phase_list = resolve_phases(phases)
     out = Path(out_dir)
+    from .build import check_output_path
+
+    check_output_path(out.absolute())  # builds go beneath it
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
+    missing = [str(d) for d in reuse or () if not Path(d).is_dir()]  # the defaults may be absent, a named one not
+    if missing:
+        raise NhError(f"--reuse {missing[0]}: no such directory; give a directory of earlier data sets or networks")
+    reuse_dirs = [Path(d) for d in (("data", "models") if reuse is None else reuse)]
+    runner = DaskRunner(scheduler) if scheduler else LocalRunner(workers)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
+        runner.close()
         raise NhError(f"-o {out}: cannot create the report directory ({exc.strerror})") from None
-    runner = DaskRunner(scheduler) if scheduler else LocalRunner(workers)
-    reuse_dirs = [Path(d) for d in (("data", "models") if reuse is None else reuse)]
     try:
         study = Study(settings, out, runner, workers=workers, reuse=reuse_dirs, progress=progress, command=command)
         for phase in phase_list:

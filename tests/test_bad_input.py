@@ -42,6 +42,11 @@ def _files(tmp_path):
     (tmp_path / "badmanifest").mkdir()
     (tmp_path / "badmanifest" / "manifest.json").write_text("{broken")
     (tmp_path / "data.npz").write_bytes(b"PK\x03\x04 not really")
+    (tmp_path / "exits.py").write_text("import sys\nsys.exit(0)\n")
+    (tmp_path / "adir").mkdir()
+    for name, content in (("listmanifest", "[1, 2]"), ("nohash", json.dumps({"settings": {}, "ocp": {}, "files": {}}))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "manifest.json").write_text(content)
 
 
 CASES = [
@@ -79,6 +84,38 @@ CASES = [
     ("x_init outside the state box", ["simulate", "--problem", "{t}/init_outside.py"], "problem.x_init: x = 2 lies outside", None),
     ("datagen default tail empty", ["datagen", "--problem", "{t}/no_tail.py", "--samples", "5", "-o", "{t}/d4.npz"],
      "leaves no tail", "{t}/d4.npz"),
+    ("model file that exits", ["simulate", "--problem", "{t}/exits.py"], "called sys.exit(0)", None),
+    ("model file that exits (build)", ["build", "--problem", "{t}/exits.py", "-o", "{t}/out9"], "called sys.exit(0)", "{t}/out9"),
+    ("manifest that is a list", ["verify", "{t}/listmanifest"], "not an nhcodegen manifest", None),
+    ("manifest without input_hash", ["simulate", "--backend", "c", "--build", "{t}/nohash"], "no valid 'input_hash'", None),
+    ("report --steps 0", ["report", "{t}/nomanifest", "--steps", "0", "-o", "{t}/rep"], "--steps 0", "{t}/rep"),
+    ("robustness --steps 0", ["robustness", "--steps", "0", "-o", "{t}/rob"], "--steps 0", "{t}/rob"),
+    ("robustness --starts 0", ["robustness", "--starts", "0", "-o", "{t}/rob2"], "--starts 0", "{t}/rob2"),
+    ("plot where a file is the parent", ["simulate", "--steps", "2", "--plot", "{t}/notadir/p.png"], "is a file, not a directory", None),
+    ("plot into a directory", ["simulate", "--steps", "2", "--plot", "{t}/adir"], "is a directory", None),
+    ("plot with an unknown format", ["simulate", "--steps", "2", "--plot", "{t}/p.xyz"], "choose a file name ending in", "{t}/p.xyz"),
+    ("scheduler not a url", ["reproduce", "--quick", "--scheduler", "not a url", "-o", "{t}/rp"], "not a scheduler address", "{t}/rp"),
+    ("missing --reuse", ["reproduce", "--quick", "--reuse", "{t}/nothere", "-o", "{t}/rp2"], "--reuse", "{t}/rp2"),
+    ("train --workers 0", ["train", "--data", "{t}/data.npz", "--workers", "0", "-o", "{t}/m3"], "--workers 0", "{t}/m3"),
+    ("datagen into an existing directory", ["datagen", "--samples", "5", "--val", "1", "-o", "{t}/adir"], "is a directory", None),
+    *[(f"-o with {c!r}", ["build", "--controller", "short", "-o", f"{{t}}/a{c}b"], "CMake and make cannot handle", f"{{t}}/a{c}b")
+      for c in (";", '"', "#", "|", "\\")],
+    ("robustness -o with ';'", ["robustness", "--controllers", "short", "--starts", "1", "-o", "{t}/r;b"], "CMake and make", "{t}/r;b"),
+    ("reproduce -o with '#'", ["reproduce", "--quick", "-o", "{t}/r#b"], "CMake and make", "{t}/r#b"),
+    ("bench -o with '|'", ["bench", "-o", "{t}/r|b"], "CMake and make", "{t}/r|b"),
+    # sizes: each bound named with the variable that lifts it, refused before any work
+    ("simulate --horizon 1000000", ["simulate", "--horizon", "1000000"], "NHCODEGEN_MAX_HORIZON=1000000", None),
+    ("build --horizon 100000", ["build", "--controller", "baseline", "--horizon", "100000", "-o", "{t}/big"],
+     "the limit 1000", "{t}/big"),
+    ("train --hidden 100000000", ["train", "--data", "{t}/data.npz", "--hidden", "100000000", "-o", "{t}/m4"],
+     "NHCODEGEN_MAX_HIDDEN", "{t}/m4"),
+    ("datagen --samples 1e9", ["datagen", "--samples", "1000000000", "-o", "{t}/d5.npz"], "NHCODEGEN_MAX_SAMPLES", "{t}/d5.npz"),
+    ("simulate --steps 1e7", ["simulate", "--steps", "10000000"], "NHCODEGEN_MAX_STEPS", None),
+    ("robustness --starts 1e7", ["robustness", "--starts", "10000000", "-o", "{t}/rob3"], "NHCODEGEN_MAX_STARTS", "{t}/rob3"),
+    ("negative seed", ["datagen", "--seed", "-1", "--samples", "5", "--val", "1", "-o", "{t}/d6.npz"], "--seed -1", "{t}/d6.npz"),
+    ("negative seed (robustness)", ["robustness", "--seed", "-1", "-o", "{t}/rob4"], "--seed -1", "{t}/rob4"),
+    ("train --batch-size 0", ["train", "--data", "{t}/data.npz", "--batch-size", "0", "-o", "{t}/m5"], "--batch-size 0", "{t}/m5"),
+    ("bench --steps 1e7", ["bench", "--steps", "10000000", "-o", "{t}/bench"], "NHCODEGEN_MAX_STEPS", "{t}/bench"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
 ]
 
@@ -137,3 +174,100 @@ def test_disk_full_during_datagen_write(tmp_path, monkeypatch):
     with pytest.raises(NhError, match="No space left"):
         files.savez_deterministic(tmp_path / "d.npz", {"a": np.zeros(3)})
     assert list(tmp_path.iterdir()) == []
+
+
+def _one_line_error(proc, fragment):
+    assert proc.returncode != 0, proc.stdout
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], proc.stderr
+
+
+def _rehash(build):
+    """Make the manifest agree with the files on disk: a consistent lie, not a corrupt file."""
+    import hashlib
+
+    path = build / "manifest.json"
+    man = json.loads(path.read_text())
+    for table in ("files", "artifact_digests"):
+        for name in man.get(table, {}):
+            man[table][name] = hashlib.sha256((build / name).read_bytes()).hexdigest()
+    path.write_text(json.dumps(man))
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("_cffi"))
+    return dst
+
+
+def test_damaged_builds_are_refused_in_one_line(tmp_path, short_build):
+    """Empty library under a manifest that agrees with it, another build's files under this
+    manifest, a file name with '/' in the manifest: each a one-line error from verify."""
+    empty = _copy(short_build, tmp_path / "empty")
+    (empty / "libnhmpc.a").write_bytes(b"")
+    _rehash(empty)
+    _one_line_error(run_cli("verify", empty, "--steps", "3"), "does not load")
+    assert not list((empty / "_cffi").glob("*.so")), "a module that cannot load stays in the cache"
+
+    other = tmp_path / "other"
+    run_cli("build", "--controller", "short", "--horizon", "5", "-o", other, check=True)
+    mixed = _copy(short_build, tmp_path / "mixed")
+    for f in other.iterdir():
+        if f.suffix in (".c", ".h", ".cpp", ".a"):
+            (mixed / f.name).write_bytes(f.read_bytes())
+    _rehash(mixed)
+    _one_line_error(run_cli("verify", mixed, "--steps", "3"), "the manifest says")
+    _one_line_error(run_cli("simulate", "--backend", "c", "--build", mixed, "--steps", "3"), "the manifest says")
+
+    slash = _copy(short_build, tmp_path / "slash")
+    man = json.loads((slash / "manifest.json").read_text())
+    man["files"]["../nhmpc.c"] = man["files"].pop("nhmpc.c")
+    (slash / "manifest.json").write_text(json.dumps(man))
+    _one_line_error(run_cli("verify", slash, "--steps", "3"), "invalid file name '../nhmpc.c'")
+
+
+def test_build_over_a_taken_backup_name(tmp_path):
+    """A stale .NAME.old.PID (a killed run of the same pid) neither blocks the swap nor is touched."""
+    from nhcodegen.build import build
+    from nhcodegen.codegen import BuildSettings
+    from nhcodegen.problem import load_problem
+
+    out = tmp_path / "s"
+    settings = BuildSettings("short", 4, 0, load_problem("pendulum"), None)
+    build(settings, out)
+    stale = tmp_path / f".s.old.{os.getpid()}"  # the name the swap used to take
+    stale.mkdir()
+    (stale / "f").write_text("stale")
+    result = build(settings, out, force=True)
+    assert not result["skipped"] and (out / "libnhmpc.a").is_file()
+    assert (stale / "f").read_text() == "stale"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["s", stale.name])
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only directory")
+def test_plot_into_read_only_directory_refused_before_the_run(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _one_line_error(run_cli("simulate", "--steps", "2", "--plot", ro / "p.png"), "cannot write in")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_size_limit_lifted_by_its_variable(monkeypatch):
+    from nhcodegen import limits
+
+    with pytest.raises(NhError, match="NHCODEGEN_MAX_HORIZON=2000"):
+        limits.check("horizon", 2000)
+    monkeypatch.setenv("NHCODEGEN_MAX_HORIZON", "2000")
+    assert limits.check("horizon", 2000) == 2000
+    monkeypatch.setenv("NHCODEGEN_MAX_HORIZON", "lots")
+    with pytest.raises(NhError, match="must be an integer"):
+        limits.check("horizon", 5)
+    for size, (low, high, what) in limits.LIMITS.items():
+        assert low <= high and what, size
+        with pytest.raises(NhError, match="must be"):
+            limits.check(size, low - 1)
