@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         check_sizes(args)
         return COMMANDS[args.command](args)
     except NhError as exc:
-        print(f"nhcodegen {args.command}: error: {exc}", file=sys.stderr)
+        print(f"nhcodegen {args.command}: error: {exc.as_flags()}", file=sys.stderr)
         return 1
     except Terminated:
         print(f"nhcodegen {args.command}: terminated", file=sys.stderr)

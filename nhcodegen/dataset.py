@@ -49,16 +49,17 @@ class DataSpec:
 
     def check(self, problem: Problem) -> None:
         if self.horizon < 1 or self.tail < 1:
-            raise NhError(f"--horizon {self.horizon} --tail {self.tail}: both must be at least 1")
+            raise NhError(f"horizon {self.horizon} tail {self.tail}: both must be at least 1", args_named=("horizon", "tail"))
         if self.samples < 1 or self.val < 0:
-            raise NhError(f"--samples {self.samples} --val {self.val}: need at least one training sample and val >= 0")
+            raise NhError(f"samples {self.samples} val {self.val}: need at least one training sample and val >= 0",
+                          args_named=("samples", "val"))
         if not 0.0 <= self.fresh_prob <= 1.0:
             raise NhError(f"fresh probability {self.fresh_prob}: must be in [0, 1]")
         half_width = (problem.x_ub - problem.x_lb) / 2
         if not np.isfinite(self.gamma) or self.gamma < 0 or (self.gamma >= half_width).any():
             i = int(np.argmin(half_width))
-            raise NhError(f"--gamma {self.gamma}: must be >= 0 and smaller than every half-width of the state box "
-                          f"(the smallest is {half_width[i]:g} for {problem.state_names[i]})")
+            raise NhError(f"gamma {self.gamma}: must be >= 0 and smaller than every half-width of the state box "
+                          f"(the smallest is {half_width[i]:g} for {problem.state_names[i]})", args_named=("gamma",))
 
 
 def _chain_sizes(n: int) -> list[int]:

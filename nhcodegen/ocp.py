@@ -94,16 +94,18 @@ class OCPSpec:
         if variant is None or not variant.optimising:
             raise NhError(f"controller {self.controller!r}: not an optimisation-based controller; choose one of {', '.join(OPTIMISING)}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
-            raise NhError(f"--horizon {self.horizon}: must be a positive integer")
+            raise NhError(f"horizon {self.horizon}: must be a positive integer", args_named=("horizon",))
         if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
-            raise NhError(f"--tail {self.tail}: must be a non-negative integer")
+            raise NhError(f"tail {self.tail}: must be a non-negative integer", args_named=("tail",))
         needs_tail = variant.needs_tail
         if needs_tail and self.tail < 1:
-            raise NhError(f"--tail {self.tail}: the {self.controller} controller needs a tail of at least 1 stage")
+            raise NhError(f"tail {self.tail}: the {self.controller} controller needs a tail of at least 1 stage",
+                          args_named=("tail",))
         if not needs_tail and self.tail != 0:
-            raise NhError(f"--tail {self.tail}: the {self.controller} controller has no tail; use --tail 0")
+            raise NhError(f"tail {self.tail}: the {self.controller} controller has no network stages; it takes 0",
+                          args_named=("tail",))
         if not np.isfinite(self.gamma) or self.gamma < 0:
-            raise NhError(f"--gamma {self.gamma}: must be a non-negative number")
+            raise NhError(f"gamma {self.gamma}: must be a non-negative number", args_named=("gamma",))
 
     @property
     def total_horizon(self) -> int:

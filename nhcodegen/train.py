@@ -46,13 +46,13 @@ class TrainSpec:
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
-            raise NhError(f"--kind {self.kind}: choose one of {', '.join(KIND_CONTROLLER)}")
+            raise NhError(f"kind {self.kind}: choose one of {', '.join(KIND_CONTROLLER)}", args_named=("kind",))
         if self.epochs < 1:
-            raise NhError(f"--epochs {self.epochs}: must be at least 1")
+            raise NhError(f"epochs {self.epochs}: must be at least 1", args_named=("epochs",))
         if not self.hidden or min(self.hidden) < 1:
-            raise NhError(f"--hidden {self.hidden}: need at least one layer of at least one unit")
+            raise NhError(f"hidden {self.hidden}: need at least one layer of at least one unit", args_named=("hidden",))
         if self.batch_size < 1 or not (self.lr > 0):
-            raise NhError("--batch-size and --lr must be positive")
+            raise NhError("batch_size and lr must be positive", args_named=("batch_size", "lr"))
 
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +220,7 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     (``problem``, if given, must be the same one)."""
     spec.check()
     if seeds < 1 or not 1 <= keep <= seeds:
-        raise NhError(f"--seeds {seeds} --keep {keep}: need 1 <= keep <= seeds")
+        raise NhError(f"seeds {seeds} keep {keep}: need 1 <= keep <= seeds", args_named=("seeds", "keep"))
     data = load_dataset(data_path)
     made_for = data.problem(f"data file {data_path}")
     if problem is not None:

@@ -67,3 +67,16 @@ def test_bad_input_one_line_error_nonzero_exit(args, fragment):
 def test_unknown_controller_is_rejected_by_argparse():
     proc = run_cli("simulate", "--controller", "magic")
     assert proc.returncode == 2 and "invalid choice" in proc.stderr
+
+
+def test_library_errors_speak_the_library_and_the_cli_maps_them_to_flags():
+    """A Python user is told about the argument they passed; a CLI user about the flag."""
+    from nhcodegen.errors import NhError
+    from nhcodegen.ocp import OCPSpec
+
+    with pytest.raises(NhError) as err:
+        OCPSpec("nh", 8, 0)
+    assert str(err.value).startswith("tail 0:") and "--" not in str(err.value)
+    assert err.value.as_flags().startswith("--tail 0:")
+    proc = run_cli("build", "--controller", "short", "--horizon", 8, "--tail", 3, "-o", "unused")
+    assert proc.returncode == 1 and "error: --tail 3: the short controller has no network stages" in proc.stderr
