@@ -43,15 +43,17 @@ def test_same_seed_same_bytes_any_workers(tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, fragment", [
-    (dict(gamma=2.5), "--gamma 2.5"),
-    (dict(gamma=-1.0), "--gamma -1.0"),
-    (dict(samples=0), "--samples 0"),
+    (dict(gamma=2.5), "^gamma 2.5"),
+    (dict(gamma=-1.0), "^gamma -1.0"),
+    (dict(samples=0), "^samples 0"),
 ])
 def test_bad_specs(tmp_path, kwargs, fragment):
+    """The library names its own arguments (the CLI turns them into flags)."""
     base = dict(problem="pendulum", horizon=8, tail=22, gamma=0.25, samples=10, val=5, seed=0)
     base.update(kwargs)
-    with pytest.raises(NhError, match=fragment):
+    with pytest.raises(NhError, match=fragment) as err:
         generate(DataSpec(**base), tmp_path / "x.npz", workers=1, progress=False)
+    assert "--" not in str(err.value) and err.value.as_flags().startswith("--")
     assert not (tmp_path / "x.npz").exists()
 
 
