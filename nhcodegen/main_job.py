@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[1/6] nhcodegen build --horizon 8 --tail 22 -o {build_dir}", flush=True)
     built = _cli("build", "--horizon", "8", "--tail", "22", "-o", str(build_dir))
     print("      " + ("up to date" if built["skipped"] else f"built in {built['seconds']:.1f} s"), flush=True)
-    print("[2/6] firmware example (plain C, links libnhmpc.a -lipopt -lstdc++ -lm)", flush=True)
+    print("[2/6] firmware example (plain C, through the top-level CMake: the controller, its runtime and IPOPT)", flush=True)
     fw = _firmware(build_dir, out)
     print("[3/6] closed loops: baseline (Python), nh (Python), nh (C through cffi)", flush=True)
     rows = [
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nC vs Python nh: |dJ|/J = {rel:.2e}; C median speed-up over Python baseline: "
           f"{rows[0][2]['solve_ms']['median'] / c['solve_ms']['median']:.1f}x")
     print(f"verify: {'passed' if ver['passed'] else 'FAILED ' + ', '.join(ver['failed_checks'])} "
-          f"(max |du0| {ver['max_u0_diff']:.1e} N, objective rel. {ver['max_objective_rel_diff']:.1e}, "
+          f"(max |du0| / max(1, |u0|) {ver['max_u0_diff']:.1e}, objective rel. {ver['max_objective_rel_diff']:.1e}, "
           f"iterations equal {100 * ver['iterations_equal_fraction']:.0f} %)")
     c_ms = rep["c_solve_ms"]
     print(f"report: {report_dir}/report.md  (C median {c_ms['median']:.2f} ms, p99 {c_ms['p99']:.2f}, max {c_ms['max']:.2f}; "
