@@ -48,29 +48,43 @@ def _alive(pid):
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_datagen_stops_with_its_workers(tmp_path, sig):
-    out = tmp_path / "out" / "d.npz"
-    proc, err = _start(["datagen", "--samples", "20000", "--val", "10", "--workers", "2", "--progress", "-o", out], tmp_path)
+def _signal_when(what, predicate, proc, err, tmp_path, sig):
+    """Wait for the marker, note the workers, send ``sig`` and wait (bounded) for the end;
+    returns (exit code, stderr, the workers that were running)."""
     try:
-        # a sample counted means the workers are solving
-        _wait_for("progress", lambda: any(f" {n}/" in (tmp_path / "stderr").read_text() for n in range(1, 20011)), proc)
+        _wait_for(what, predicate, proc)
         workers = _children(proc.pid)
-        assert workers, "no worker processes"
         proc.send_signal(sig)
         rc = proc.wait(timeout=WAIT)
     finally:
         if proc.poll() is None:
             proc.kill()
         err.close()
-    stderr = (tmp_path / "stderr").read_text()
-    assert rc == (130 if sig == signal.SIGINT else 143), stderr
-    assert "Traceback" not in stderr, stderr
-    assert stderr.strip().splitlines()[-1].endswith("interrupted" if sig == signal.SIGINT else "terminated")
+    return rc, (tmp_path / "stderr").read_text(), workers
+
+
+def _assert_gone(workers, why):
     deadline = time.monotonic() + 10
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not [w for w in workers if _alive(w)], "workers outlived their parent"
+    assert not [w for w in workers if _alive(w)], why
+
+
+def _datagen_progress(tmp_path):
+    return lambda: any(f" {n}/" in (tmp_path / "stderr").read_text() for n in range(1, 20011))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_datagen_stops_with_its_workers(tmp_path, sig):
+    out = tmp_path / "out" / "d.npz"
+    proc, err = _start(["datagen", "--samples", "20000", "--val", "10", "--workers", "2", "--progress", "-o", out], tmp_path)
+    # a sample counted means the workers are solving
+    rc, stderr, workers = _signal_when("progress", _datagen_progress(tmp_path), proc, err, tmp_path, sig)
+    assert workers, "no worker processes"
+    assert rc == (130 if sig == signal.SIGINT else 143), stderr
+    assert "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1].endswith("interrupted" if sig == signal.SIGINT else "terminated")
+    _assert_gone(workers, "workers outlived their parent")
     assert list(out.parent.iterdir()) == [], list(out.parent.iterdir())
 
 
@@ -78,34 +92,22 @@ def test_killed_parent_takes_its_workers(tmp_path):
     """SIGKILL gives the parent no chance to clean up: the kernel ends the workers."""
     out = tmp_path / "out" / "d.npz"
     proc, err = _start(["datagen", "--samples", "20000", "--val", "10", "--workers", "2", "--progress", "-o", out], tmp_path)
-    try:
-        _wait_for("progress", lambda: any(f" {n}/" in (tmp_path / "stderr").read_text() for n in range(1, 20011)), proc)
-        workers = [w for w in _children(proc.pid)]
-        proc.kill()
-        proc.wait(timeout=WAIT)
-    finally:
-        err.close()
-    deadline = time.monotonic() + 10
-    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not [w for w in workers if _alive(w)], "orphaned workers"
+    _, _, workers = _signal_when("progress", _datagen_progress(tmp_path), proc, err, tmp_path, signal.SIGKILL)
+    _assert_gone(workers, "orphaned workers")
 
 
 def test_terminated_build_leaves_nothing_and_reruns(tmp_path):
     out = tmp_path / "builds" / "s"
     args = ["build", "--controller", "short", "--horizon", "4", "-o", out]
     proc, err = _start(args, tmp_path)
-    try:
-        # CMake is running: the temporary tree beside the output and the CMake directory exist
-        _wait_for("the CMake directory", lambda: list((tmp_path / "tmp").glob("nhmpc-cmake-*")), proc)
-        assert [p for p in out.parent.iterdir() if p.name.startswith(".s.")]
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=WAIT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        err.close()
-    stderr = (tmp_path / "stderr").read_text()
+    seen = []  # CMake is running: the temporary tree beside the output and the CMake directory exist
+
+    def cmake_running():
+        seen[:] = [p for p in out.parent.iterdir() if p.name.startswith(".s.")] if out.parent.is_dir() else []
+        return list((tmp_path / "tmp").glob("nhmpc-cmake-*")) and seen
+
+    rc, stderr, _ = _signal_when("the CMake directory", cmake_running, proc, err, tmp_path, signal.SIGTERM)
+    assert seen
     assert rc == 143 and "Traceback" not in stderr, stderr
     assert list(out.parent.iterdir()) == [], list(out.parent.iterdir())
     assert list((tmp_path / "tmp").iterdir()) == [], list((tmp_path / "tmp").iterdir())
@@ -119,19 +121,8 @@ def test_terminated_train_ends_its_workers_and_leaves_no_directory(tmp_path, sma
     out = tmp_path / "models"
     proc, err = _start(["train", "--data", small_dataset, "--seeds", "2", "--keep", "1", "--epochs", "100000",
                         "--workers", "2", "--progress", "-o", out], tmp_path)
-    try:
-        _wait_for("progress", lambda: re.search(r"\| [1-9][0-9]*/", (tmp_path / "stderr").read_text()), proc)
-        workers = _children(proc.pid)
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=WAIT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        err.close()
-    stderr = (tmp_path / "stderr").read_text()
+    progress = lambda: re.search(r"\| [1-9][0-9]*/", (tmp_path / "stderr").read_text())  # noqa: E731
+    rc, stderr, workers = _signal_when("progress", progress, proc, err, tmp_path, signal.SIGTERM)
     assert rc == 143 and "Traceback" not in stderr, stderr
-    deadline = time.monotonic() + 10
-    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not [w for w in workers if _alive(w)], "workers outlived their parent"
+    _assert_gone(workers, "workers outlived their parent")
     assert not out.exists()
