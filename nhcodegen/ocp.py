@@ -36,7 +36,7 @@ from . import variants
 from .errors import NhError
 from .network import MLP
 from .problem import Problem
-from .variants import CONTROLLERS, NETWORK_KIND, OPTIMISING  # noqa: F401  (re-exported)
+from .variants import NETWORK_KIND, OPTIMISING
 # nh-soft: weight of the penalty per unit of violation relative to the box half-width,
 # rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty (exact once rho
 # exceeds the bounds' multipliers) rounded off within eps, so IPOPT sees a C1 objective
