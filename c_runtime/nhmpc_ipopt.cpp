@@ -23,6 +23,7 @@
 #include "IpIpoptApplication.hpp"
 #include "IpTNLP.hpp"
 #include "nhmpc_kkt.h"
+#include "nhmpc_runtime.h"
 
 // IPOPT 3.11's HSL loader takes MA27's routines as function pointers: nhcodegen's KKT
 // solver (nhmpc_kkt.c) plugs in there. IPOPT builds without the loader keep MUMPS only.
@@ -50,7 +51,7 @@ public:
     // creation of its data (not from each ReOptimizeTNLP) and has no max_wall_time.
     double cpu_limit = 0.0, wall_limit = 0.0;  // seconds, 0 = none
     std::clock_t cpu_start = 0;
-    std::chrono::steady_clock::time_point wall_start;
+    nhmpc_time_checks *checks = nullptr;  // the caller's, for the current solve
     bool timed_out = false;
     double callback_seconds = 0.0;  // wall time inside the NLP callbacks this solve
 
@@ -63,18 +64,20 @@ public:
         return ok;
     }
 
-    void start_clock() {
+    void start_clock(nhmpc_time_checks *solve_checks) {
         cpu_start = std::clock();
-        wall_start = std::chrono::steady_clock::now();
+        checks = solve_checks;
         timed_out = false;
         callback_seconds = 0.0;
     }
 
-    bool out_of_time() const {
+    // one check of the limits: its time is recorded before the decision
+    bool out_of_time() {
+        const double now = nhmpc_wall_time();
+        checks->longest_gap = std::fmax(checks->longest_gap, now - checks->last_check);
+        checks->last_check = now;
         if (cpu_limit > 0.0 && double(std::clock() - cpu_start) / CLOCKS_PER_SEC > cpu_limit) return true;
-        if (wall_limit > 0.0 && std::chrono::duration<double>(std::chrono::steady_clock::now() - wall_start).count() > wall_limit)
-            return true;
-        return false;
+        return wall_limit > 0.0 && now - checks->origin > wall_limit;
     }
 
     bool get_nlp_info(Index &n, Index &m, Index &nnz_jac_g, Index &nnz_h_lag, IndexStyleEnum &index_style) override {
@@ -329,7 +332,7 @@ bool set_iteration_cap(nhmpc_ipopt *s, int cap) {
 }
 
 int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals, double *objective,
-               int *iterations) {
+               int *iterations, nhmpc_time_checks *checks) {
     *objective = NAN;
     *iterations = 0;
     if (s == nullptr) return Ipopt::Internal_Error;
@@ -340,7 +343,7 @@ int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z
     t.z_u = z_u;
     t.objective = NAN;
     t.iterations = 0;
-    t.start_clock();
+    t.start_clock(checks);
     Ipopt::ApplicationReturnStatus status;
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
@@ -403,8 +406,15 @@ int nhmpc_ipopt_set_lazy(nhmpc_ipopt *s, int on) {
 }
 
 int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
-                      double *objective, int *iterations) {
-    if (s == nullptr || !s->lazy || s->relaxed == nullptr) return solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations);
+                      double *objective, int *iterations, nhmpc_time_checks *checks) {
+    nhmpc_time_checks own_checks;
+    if (checks == nullptr) {
+        own_checks.origin = own_checks.last_check = nhmpc_wall_time();
+        own_checks.longest_gap = 0.0;
+        checks = &own_checks;
+    }
+    if (s == nullptr || !s->lazy || s->relaxed == nullptr)
+        return solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations, checks);
     const size_t n = static_cast<size_t>(s->nlp.n), m = static_cast<size_t>(s->nlp.m), m_r = static_cast<size_t>(s->relaxed->nlp.m);
     int relaxed_iterations = 0;
     double relaxed_callbacks = 0.0;
@@ -413,7 +423,7 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
         try {
             std::vector<double> start(x, x + n), duals(mult_g, mult_g + m), lower(z_l, z_l + n), upper(z_u, z_u + n);
             // the relaxed NLP's rows are the first m_r: it reads and writes the first m_r multipliers
-            const int status = solve_once(s->relaxed, x, mult_g, z_l, z_u, warm_duals, objective, &relaxed_iterations);
+            const int status = solve_once(s->relaxed, x, mult_g, z_l, z_u, warm_duals, objective, &relaxed_iterations, checks);
             relaxed_callbacks = s->relaxed->tnlp->callback_seconds;
             if (solved(status) && dropped_rows_hold(s, x)) {
                 std::fill(mult_g + m_r, mult_g + m, 0.0);  // the rows are inactive: zero multipliers
@@ -439,17 +449,14 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
     CallbackTNLP &full = *s->tnlp;
     const bool cut_iterations = tried_relaxed && relaxed_iterations > 0;
     if (cut_iterations && !set_iteration_cap(s, std::max(0, s->max_iter - relaxed_iterations))) return Ipopt::Internal_Error;
-    const double cpu_limit = full.cpu_limit, wall_limit = full.wall_limit;
-    if (tried_relaxed) {
-        const CallbackTNLP &first = *s->relaxed->tnlp;
-        const double cpu_used = double(std::clock() - first.cpu_start) / CLOCKS_PER_SEC;
-        const double wall_used = std::chrono::duration<double>(std::chrono::steady_clock::now() - first.wall_start).count();
-        if (cpu_limit > 0.0) full.cpu_limit = std::fmax(1e-9, cpu_limit - cpu_used);
-        if (wall_limit > 0.0) full.wall_limit = std::fmax(1e-9, wall_limit - wall_used);
+    // (the wall-clock limit counts from checks->origin for both)
+    const double cpu_limit = full.cpu_limit;
+    if (tried_relaxed && cpu_limit > 0.0) {
+        const double cpu_used = double(std::clock() - s->relaxed->tnlp->cpu_start) / CLOCKS_PER_SEC;
+        full.cpu_limit = std::fmax(1e-9, cpu_limit - cpu_used);
     }
-    const int status = solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations);
+    const int status = solve_once(s, x, mult_g, z_l, z_u, warm_duals, objective, iterations, checks);
     full.cpu_limit = cpu_limit;
-    full.wall_limit = wall_limit;
     if (cut_iterations) set_iteration_cap(s, s->max_iter);
     *iterations += relaxed_iterations;
     s->tnlp->callback_seconds += relaxed_callbacks;

@@ -54,16 +54,28 @@ int nhmpc_ipopt_set_warm_mu_init(nhmpc_ipopt *solver, double mu);
 int nhmpc_ipopt_use_kkt_solver(nhmpc_ipopt *solver, int own);
 
 /* Limit each solve to `seconds` of process CPU time (wall_clock = 0) or of wall-clock time
- * (wall_clock = 1); 0 removes the limit. Checked at every IPOPT iteration, so a solve
- * overruns by IPOPT's initialisation and one iteration at most; a solve stopped this way returns
+ * (wall_clock = 1, counted from nhmpc_time_checks.origin); 0 removes the limit. Checked at
+ * every IPOPT iteration (of the restoration phase too), so a solve overruns by the iteration
+ * that crosses the limit and its wind-down (see nhmpc_time_checks); a solve stopped this way returns
  * Maximum_CpuTime_Exceeded (-4). 1 on success, 0 for a negative or non-finite value. */
 int nhmpc_ipopt_set_time_limit(nhmpc_ipopt *solver, int wall_clock, double seconds);
 
+/* The time checks of one solve, on nhmpc_wall_time()'s clock. The caller sets origin (its own
+ * start; the wall-clock limit counts from it) and last_check = origin, longest_gap = 0; each
+ * check of the limits (every IPOPT iteration) sets last_check and keeps in longest_gap the
+ * longest stretch between two consecutive ones. The caller closes the last stretch at its
+ * return; then a solve that stopped at a wall-clock limit L returned within L + 2 longest_gap
+ * of origin (the stretch that crossed L, then the wind-down). */
+typedef struct {
+    double origin, last_check, longest_gap;
+} nhmpc_time_checks;
+
 /* Solve. x: start point in, solution out (n values). mult_g (m), z_l, z_u (n): read as
- * the dual start when warm_duals is nonzero, written with the final duals. Returns
- * IPOPT's ApplicationReturnStatus; *objective and *iterations are always written. */
+ * the dual start when warm_duals is nonzero, written with the final duals. checks: as above
+ * (NULL: the limit counts from this call). Returns IPOPT's ApplicationReturnStatus;
+ * *objective and *iterations are always written. */
 int nhmpc_ipopt_solve(nhmpc_ipopt *solver, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
-                      double *objective, int *iterations);
+                      double *objective, int *iterations, nhmpc_time_checks *checks);
 
 /* Lazy rows: `relaxed` is the same NLP (same n, callbacks' user) without its last rows; with
  * lazy on, a solve tries it first and keeps its solution when the left-out rows hold there (then

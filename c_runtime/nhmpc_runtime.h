@@ -3,6 +3,10 @@
 #ifndef NHMPC_RUNTIME_H
 #define NHMPC_RUNTIME_H
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 /* Status codes returned by every nhmpc_* call (and in nhmpc_info.status).
  * 0 and 1 mean the returned input is the optimiser's; every other code comes with
  * the safe input (see nhmpc.h). Codes >= 20 mean the call itself was invalid. */
@@ -60,5 +64,9 @@ void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, d
  * nhmpc_mlp_eval with this work: one reverse sweep of c, and for each hidden layer
  * sum_k adj_k tanh''(z_k) dz_k/dx dz_k/dx^T (the linear maps add no curvature). */
 void nhmpc_mlp_curvature(const nhmpc_mlp *m, const double *c, double *H, double *work);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif

@@ -10,6 +10,7 @@ the paper's sizes and labelled as projections (``--full`` runs the paper sizes).
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -276,3 +277,67 @@ def nh_verdict(r: dict[str, Any]) -> str:
 
 def write(result: dict[str, Any], path: Path) -> None:
     path.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+
+
+def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: int = 0, problem_ref: str = "pendulum",
+                     model: str | None = None, controller: str = "nh", progress: bool = True) -> dict[str, Any]:
+    """How late max_wall_time ``time_limit`` can act: ``starts`` solves from random states of the box
+    (many infeasible, some through the restoration phase), the handle reset every 50 as after a
+    fault. Per solve the return time, its thread CPU time (wall minus CPU is time the process
+    was not running: on a loaded machine, other processes) and the longest stretch between two
+    time checks (``time_check_gap``); the bound is return <= time_limit + 2 gaps."""
+    if not (time_limit > 0 and np.isfinite(time_limit)):
+        raise NhError(f"time_limit {time_limit}: must be a positive number of seconds", args_named=("time_limit",))
+    if starts < 1:
+        raise NhError(f"starts {starts}: must be at least 1", args_named=("starts",))
+    out_dir = Path(out_dir).absolute()
+    check_output_path(out_dir)
+    problem = load_problem(problem_ref)
+    N, M = problem.horizon, problem.short_horizon
+    horizon, tail = (M, N - M) if controller != "baseline" else (N, 0)
+    build_dir = out_dir / f"{problem.name}_{controller}_{horizon}_{tail}"
+    build(BuildSettings(controller, horizon, tail, problem_ref, model if tail else None), build_dir)
+    rng = np.random.default_rng(seed)
+    wall, cpu, gap, statuses = np.empty(starts), np.empty(starts), np.empty(starts), {}
+    report_every = max(1, starts // 20)
+    with CController(build_dir) as c:
+        if c.set_option("max_wall_time", time_limit) != 0:
+            raise NhError(f"time_limit {time_limit}: the controller refused it", args_named=("time_limit",))
+        for i in range(starts):
+            if i % 50 == 0:
+                c.reset()
+            x = rng.uniform(problem.x_lb, problem.x_ub)
+            t_cpu = time.thread_time()
+            _, info = c(x)
+            cpu[i] = time.thread_time() - t_cpu
+            wall[i], gap[i] = info.solve_time, c.time_check_gap()
+            statuses[info.status] = statuses.get(info.status, 0) + 1
+            if progress and (i + 1) % report_every == 0:
+                print(f"bench: time limit {i + 1}/{starts}", flush=True)
+    late = wall - time_limit
+    worst = int(np.argmax(late))
+    return {"machine": machine.describe(), "load_average": os.getloadavg()[0], "problem": problem.name, "controller": controller,
+            "horizon": horizon, "tail": tail,
+            "limit_ms": time_limit * 1e3, "starts": starts, "seed": seed, "statuses": statuses,
+            "return_ms": {"max": float(wall.max() * 1e3), "p99_9": float(np.percentile(wall, 99.9) * 1e3)},
+            "cpu_ms": {"max": float(cpu.max() * 1e3), "p99_9": float(np.percentile(cpu, 99.9) * 1e3)},
+            "worst_overrun_ms": float(late[worst] * 1e3), "gap_at_worst_ms": float(gap[worst] * 1e3),
+            "preempted_at_worst_ms": float((wall[worst] - cpu[worst]) * 1e3),
+            "worst_cpu_overrun_ms": float((cpu - time_limit).max() * 1e3),
+            "gap_ms": {"median": float(np.median(gap) * 1e3), "p99_9": float(np.percentile(gap, 99.9) * 1e3), "max": float(gap.max() * 1e3)},
+            "past_limit": int((late > 0).sum()), "within_bound": int((wall <= time_limit + 2 * gap + 1e-9).sum())}
+
+
+def format_time_limit(r: dict[str, Any]) -> str:
+    m = r["machine"]
+    return "\n".join([
+        f"# time limit {r['limit_ms']:g} ms: {r['problem']} {r['controller']} ({r['horizon']}, {r['tail']}), {r['starts']} random states "
+        f"of the box (seed {r['seed']}); {m['cpu']}, load average {r['load_average']:.1f}",
+        f"statuses: {', '.join(f'{k} {v}' for k, v in sorted(r['statuses'].items()))}",
+        f"return: max {r['return_ms']['max']:.2f} ms, p99.9 {r['return_ms']['p99_9']:.2f} ms; thread CPU: max {r['cpu_ms']['max']:.2f} ms, "
+        f"p99.9 {r['cpu_ms']['p99_9']:.2f} ms",
+        f"worst overrun {r['worst_overrun_ms']:.2f} ms (its gap {r['gap_at_worst_ms']:.2f} ms, not running {r['preempted_at_worst_ms']:.2f} ms); "
+        f"worst CPU-time overrun {r['worst_cpu_overrun_ms']:.2f} ms",
+        f"time-check gap: median {r['gap_ms']['median']:.3f} ms, p99.9 {r['gap_ms']['p99_9']:.3f} ms, max {r['gap_ms']['max']:.3f} ms",
+        f"past the limit: {r['past_limit']}; within limit + 2 gaps: {r['within_bound']} of {r['starts']}",
+    ])

@@ -281,12 +281,20 @@ class CController:
         return u, SolveInfo(success=status in SUCCESS, status=self.status_name(status), iterations=int(info.iterations),
                             solve_time=float(info.solve_time), objective=float(info.objective))
 
-    def callback_time(self) -> float:
-        """Seconds the last solve spent in the generated NLP functions (the rest is IPOPT's)."""
-        if not self.api.has("get_callback_time"):  # a build from before this accessor
+    def _seconds(self, accessor: str) -> float:
+        if not self.api.has(accessor):  # a build from before this accessor
             return float("nan")
         seconds = self.ffi.new("double *")
-        return float(seconds[0]) if self.api.fn("get_callback_time")(self.handle, seconds) == 0 else float("nan")
+        return float(seconds[0]) if self.api.fn(accessor)(self.handle, seconds) == 0 else float("nan")
+
+    def callback_time(self) -> float:
+        """Seconds the last solve spent in the generated NLP functions (the rest is IPOPT's)."""
+        return self._seconds("get_callback_time")
+
+    def time_check_gap(self) -> float:
+        """The longest stretch [s] of the last solve between two checks of its time limits: with
+        max_wall_time L the solve returned within L plus twice this."""
+        return self._seconds("get_time_check_gap")
 
     def set_lazy_tail_rows(self, on: bool) -> int:
         """Lazy tail bounds on or off (the option lazy_tail_rows of controllers with tail rows)."""

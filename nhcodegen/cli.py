@@ -129,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="state network of the nh controller (default: the shipped one)")
     p.add_argument("--scaling", default=None, metavar="N=MODEL,...",
                    help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own network")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="instead of the figures above: how late max_wall_time SECONDS acts, over --starts random states of the box")
+    p.add_argument("--starts", type=int, default=10000, help="random states of --time-limit")
+    p.add_argument("--seed", type=int, default=0, help="seed of --time-limit's states")
+    p.add_argument("--controller", default="nh", choices=("nh", "baseline"), help="the controller of --time-limit")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility, stabilisation, failure causes", formatter_class=fmt)
@@ -412,8 +417,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 @command("bench")
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import bench, format_table
+    from .bench import bench, format_table, format_time_limit, time_limit_study
 
+    if args.time_limit is not None:
+        r = time_limit_study(args.output, args.time_limit, args.starts, args.seed, problem_ref=args.problem,
+                             model=args.model, controller=args.controller, progress=not args.json)
+        print(json.dumps(r) if args.json else format_time_limit(r))
+        return 0
     for name in ("steps", "datagen_samples", "train_epochs"):
         if getattr(args, name) < 1 or (name == "datagen_samples" and args.datagen_samples < 6):
             raise NhError(f"--{name.replace('_', '-')} {getattr(args, name)}: too small")

@@ -8,10 +8,12 @@ limit, and the CPU time it took exceeds the limit by at most a few of its own it
 """
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from nhcodegen.bind import CController
 from nhcodegen.ocp import DEFAULT_IPOPT_OPTIONS
 
@@ -67,3 +69,45 @@ def test_limit_applies_to_each_solve_not_to_the_handle_lifetime(nh_build, pendul
             pass
         u, info = c(pendulum.x_init)
     assert info.success, info.status
+
+
+TIME_CHECK_SEED = 20261215
+
+
+@pytest.fixture(scope="module")
+def quad_short_build(tmp_path_factory):
+    """A model with two inputs and a non-zero equilibrium, without a network: the cheapest build."""
+    out = tmp_path_factory.mktemp("builds") / "quad_short"
+    quad = Path(__file__).resolve().parents[1] / "examples" / "models" / "planar_quadrotor.py"
+    run_cli("build", "--problem", quad, "--controller", "short", "--horizon", 10, "-o", out, check=True)
+    return out
+
+
+@pytest.mark.parametrize("which", ["nh_build", "quad_short_build"])
+def test_wall_limit_acts_at_the_first_check_past_it(which, request):
+    """From random states in the box (many infeasible, some needing the restoration phase), every
+    solve returns within L + 2 time-check gaps: the limit is enforced at each check, over both
+    runs of a lazy tail-bound solve. An identity of the solve's own clock, not a time budget."""
+    build = request.getfixturevalue(which)
+    rng = np.random.default_rng(TIME_CHECK_SEED)
+    print(f"seed {TIME_CHECK_SEED}")
+    with CController(build) as c:
+        p = c.problem()
+        assert c(p.x_init)[1].success
+        _, first, cpu = _cpu_of_solve(c, p.x_init)
+        limit = max(cpu, 1e-4) * 2  # about two warm solves: cold, infeasible starts hit it
+        assert c.set_option("max_wall_time", limit) == 0
+        stopped = 0
+        for k in range(150):
+            if k % 25 == 0:
+                c.reset()
+            u, info = c(rng.uniform(p.x_lb, p.x_ub))
+            gap = c.time_check_gap()
+            assert 0.0 < gap <= info.solve_time + 1e-12
+            assert info.solve_time <= limit + 2 * gap + 1e-9, (k, info, gap)
+            assert np.isfinite(u).all()
+            if info.status == "max_cpu_time":
+                stopped += 1
+                assert info.solve_time > limit
+    print(f"{which}: limit {limit * 1e3:.3f} ms, {stopped} of 150 solves stopped by it")
+    assert stopped > 0  # the check above was exercised on solves the limit cut
