@@ -280,12 +280,17 @@ def write(result: dict[str, Any], path: Path) -> None:
 
 
 def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: int = 0, problem_ref: str = "pendulum",
-                     model: str | None = None, controller: str = "nh", progress: bool = True) -> dict[str, Any]:
-    """How late max_wall_time ``time_limit`` can act: ``starts`` solves from random states of the box
-    (many infeasible, some through the restoration phase), the handle reset every 50 as after a
-    fault. Per solve the return time, its thread CPU time (wall minus CPU is time the process
-    was not running: on a loaded machine, other processes) and the longest stretch between two
-    time checks (``time_check_gap``); the bound is return <= time_limit + 2 gaps."""
+                     model: str | None = None, controller: str = "nh", clock: str = "wall",
+                     progress: bool = True) -> dict[str, Any]:
+    """How late a time limit can act: ``starts`` solves from random states of the box (many
+    infeasible, some through the restoration phase), the handle reset every 50 as after a fault,
+    each limited to ``time_limit`` seconds of wall-clock (``clock="wall"``: max_wall_time) or
+    CPU time (``"cpu"``: max_cpu_time, which another process cannot advance, so a loaded machine
+    shows what a quiet one would). Per solve the return time, its thread CPU time (wall minus CPU:
+    time the process was not running) and the longest stretch between two time checks
+    (``time_check_gap``); under max_wall_time, return <= time_limit + 2 gaps."""
+    if clock not in ("wall", "cpu"):
+        raise NhError(f"clock {clock!r}: choose wall or cpu", args_named=("clock",))
     if not (time_limit > 0 and np.isfinite(time_limit)):
         raise NhError(f"time_limit {time_limit}: must be a positive number of seconds", args_named=("time_limit",))
     if starts < 1:
@@ -301,7 +306,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     wall, cpu, gap, statuses = np.empty(starts), np.empty(starts), np.empty(starts), {}
     report_every = max(1, starts // 20)
     with CController(build_dir) as c:
-        if c.set_option("max_wall_time", time_limit) != 0:
+        if c.set_option(f"max_{clock}_time", time_limit) != 0:
             raise NhError(f"time_limit {time_limit}: the controller refused it", args_named=("time_limit",))
         for i in range(starts):
             if i % 50 == 0:
@@ -317,7 +322,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     late = wall - time_limit
     worst = int(np.argmax(late))
     return {"machine": machine.describe(), "load_average": os.getloadavg()[0], "problem": problem.name, "controller": controller,
-            "horizon": horizon, "tail": tail,
+            "horizon": horizon, "tail": tail, "clock": clock,
             "limit_ms": time_limit * 1e3, "starts": starts, "seed": seed, "statuses": statuses,
             "return_ms": {"max": float(wall.max() * 1e3), "p99_9": float(np.percentile(wall, 99.9) * 1e3)},
             "cpu_ms": {"max": float(cpu.max() * 1e3), "p99_9": float(np.percentile(cpu, 99.9) * 1e3)},
@@ -331,7 +336,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
 def format_time_limit(r: dict[str, Any]) -> str:
     m = r["machine"]
     return "\n".join([
-        f"# time limit {r['limit_ms']:g} ms: {r['problem']} {r['controller']} ({r['horizon']}, {r['tail']}), {r['starts']} random states "
+        f"# max_{r['clock']}_time {r['limit_ms']:g} ms: {r['problem']} {r['controller']} ({r['horizon']}, {r['tail']}), {r['starts']} random states "
         f"of the box (seed {r['seed']}); {m['cpu']}, load average {r['load_average']:.1f}",
         f"statuses: {', '.join(f'{k} {v}' for k, v in sorted(r['statuses'].items()))}",
         f"return: max {r['return_ms']['max']:.2f} ms, p99.9 {r['return_ms']['p99_9']:.2f} ms; thread CPU: max {r['cpu_ms']['max']:.2f} ms, "
@@ -339,5 +344,6 @@ def format_time_limit(r: dict[str, Any]) -> str:
         f"worst overrun {r['worst_overrun_ms']:.2f} ms (its gap {r['gap_at_worst_ms']:.2f} ms, not running {r['preempted_at_worst_ms']:.2f} ms); "
         f"worst CPU-time overrun {r['worst_cpu_overrun_ms']:.2f} ms",
         f"time-check gap: median {r['gap_ms']['median']:.3f} ms, p99.9 {r['gap_ms']['p99_9']:.3f} ms, max {r['gap_ms']['max']:.3f} ms",
-        f"past the limit: {r['past_limit']}; within limit + 2 gaps: {r['within_bound']} of {r['starts']}",
+        f"past the limit: {r['past_limit']}; within limit + 2 gaps: {r['within_bound']} of {r['starts']}"
+        + (" (the bound of max_wall_time)" if r["clock"] == "cpu" else ""),
     ])

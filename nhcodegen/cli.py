@@ -134,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--starts", type=int, default=10000, help="random states of --time-limit")
     p.add_argument("--seed", type=int, default=0, help="seed of --time-limit's states")
     p.add_argument("--controller", default="nh", choices=("nh", "baseline"), help="the controller of --time-limit")
+    p.add_argument("--clock", default="wall", choices=("wall", "cpu"),
+                   help="--time-limit as max_wall_time or max_cpu_time (CPU time: what a quiet machine would show)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility, stabilisation, failure causes", formatter_class=fmt)
@@ -421,7 +423,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.time_limit is not None:
         r = time_limit_study(args.output, args.time_limit, args.starts, args.seed, problem_ref=args.problem,
-                             model=args.model, controller=args.controller, progress=not args.json)
+                             model=args.model, controller=args.controller, clock=args.clock, progress=not args.json)
         print(json.dumps(r) if args.json else format_time_limit(r))
         return 0
     for name in ("steps", "datagen_samples", "train_epochs"):

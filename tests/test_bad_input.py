@@ -116,6 +116,9 @@ CASES = [
     ("negative seed (robustness)", ["robustness", "--seed", "-1", "-o", "{t}/rob4"], "--seed -1", "{t}/rob4"),
     ("train --batch-size 0", ["train", "--data", "{t}/data.npz", "--batch-size", "0", "-o", "{t}/m5"], "--batch-size 0", "{t}/m5"),
     ("bench --steps 1e7", ["bench", "--steps", "10000000", "-o", "{t}/bench"], "NHCODEGEN_MAX_STEPS", "{t}/bench"),
+    ("bench --time-limit 0", ["bench", "--time-limit", "0", "-o", "{t}/tl"], "--time-limit 0.0: must be a positive", "{t}/tl"),
+    ("bench --time-limit nan", ["bench", "--time-limit", "nan", "-o", "{t}/tl2"], "--time-limit nan", "{t}/tl2"),
+    ("bench --starts 1e7", ["bench", "--time-limit", "0.01", "--starts", "10000000", "-o", "{t}/tl3"], "NHCODEGEN_MAX_STARTS", "{t}/tl3"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
 ]
 

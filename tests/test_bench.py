@@ -39,3 +39,16 @@ def test_bench_json_is_well_formed(tmp_path):
     assert r["build_from_scratch_s"] > 0 and r["machine"]["cores"] >= 1
     text = run_cli("bench", "--steps", 0).stderr
     assert "--steps 0" in text
+
+
+def test_time_limit_study_bounds_every_solve(tmp_path):
+    """bench --time-limit: every solve returned within the limit plus two time-check gaps (the
+    identity the controller's time checks guarantee), and the figures add up."""
+    proc = run_cli("bench", "--time-limit", 0.002, "--starts", 40, "--seed", 3, "--controller", "baseline",
+                   "-o", tmp_path / "tl", "--json", check=True, timeout=900)
+    r = json.loads(proc.stdout)
+    print(f"seed {r['seed']}: statuses {r['statuses']}")
+    assert r["clock"] == "wall" and r["starts"] == 40 and sum(r["statuses"].values()) == 40
+    assert r["past_limit"] > 0 and r["statuses"].get("max_cpu_time", 0) > 0  # the limit acted
+    assert r["within_bound"] == 40
+    assert 0 < r["gap_ms"]["median"] <= r["gap_ms"]["p99_9"] <= r["gap_ms"]["max"]
