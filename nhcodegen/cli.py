@@ -163,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("simulate", "datagen", "verify", "report", "robustness", "train"):
         sub.choices[name].add_argument("--progress", action="store_true",
                                        help="show progress bars on stderr even when it is not a terminal")
+    for name, jobs in (("datagen", "data chains"), ("train", "seeds"), ("robustness", "starts")):
+        sub.choices[name].add_argument("--scheduler", default=None, metavar="ADDRESS",
+                                       help=f"run the {jobs} on the Dask distributed scheduler at ADDRESS (tcp://host:port) "
+                                            "instead of local processes; its workers must see the files at the same paths")
 
     p = sub.add_parser("reproduce", help="run the paper's whole study (Tables II-III, Figs. 2-4) and write a report", formatter_class=fmt)
     p.add_argument("-o", "--output", default="report", help="report directory (report.md, report.json, PNGs; cache/ inside)")
@@ -174,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="parallel local processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the tasks (training seeds, builds, closed loops, sweep points) on the Dask distributed scheduler at ADDRESS "
-                        "(tcp://host:port); its workers must see -o at the same path; data generation stays on local processes")
+                        "(tcp://host:port) instead of local processes; its workers must see -o at the same path")
     p.add_argument("--reuse", action="append", default=None, metavar="DIR",
                    help="directory searched for identical prior work (data set with the same settings; networks trained on the same data "
                         "with the same settings); repeatable (default: data and models)")
@@ -224,6 +228,10 @@ def check_sizes(args: argparse.Namespace) -> None:
         value = getattr(args, size, None)
         if isinstance(value, int) and not isinstance(value, bool):
             limits.check(size, value)
+    if getattr(args, "scheduler", None) is not None:  # its form, before any connection or work
+        from .parallel import check_scheduler_address
+
+        check_scheduler_address(args.scheduler)
     if isinstance(getattr(args, "seed", None), int) and args.seed < 0:  # numpy seeds are non-negative
         raise NhError(f"--seed {args.seed}: must be a non-negative integer")
     if isinstance(getattr(args, "hidden", None), str):
@@ -344,7 +352,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
     result = generate(spec, out, workers=args.workers, progress=_progress(args),
-                      command=_fmt_command(args.argv), engine=args.engine)
+                      command=_fmt_command(args.argv), engine=args.engine, scheduler=args.scheduler)
     if args.json:
         print(json.dumps(result))
     else:
@@ -454,7 +462,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time)
     records = Path(args.records) if args.records else out / "records.jsonl"
     r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
-            workers=args.workers, progress=_progress(args), records=records)
+            workers=args.workers, progress=_progress(args), records=records, scheduler=args.scheduler)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 
@@ -469,7 +477,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
-                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem)
+                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler)
     if args.json:
         print(json.dumps(report))
         return 0

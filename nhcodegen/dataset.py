@@ -167,10 +167,11 @@ def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.nd
 
 
 def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress: bool = True,
-             command: str | None = None, engine: str = "python") -> dict[str, Any]:
+             command: str | None = None, engine: str = "python", scheduler: str | None = None) -> dict[str, Any]:
     """Run all chains, verify the tightening, and write the data set atomically.
 
-    ``engine``: "python" (CasADi + IPOPT) or "c" (the generated C controller of Phi_gamma,
+    The chains run on ``workers`` local processes, or on the Dask cluster at ``scheduler``
+    (:mod:`nhcodegen.parallel`); the file is the same either way. ``engine``: "python" (CasADi + IPOPT) or "c" (the generated C controller of Phi_gamma,
     built first: several times faster; same OCP, optima equal to solver tolerance)."""
     problem = as_problem(spec.problem)
     spec.check(problem)
@@ -198,7 +199,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
 
         bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
     try:
-        results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, initializer=_worker_init,
+        results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, scheduler=scheduler,
+                                    initializer=_worker_init,
                                     initargs=(spec, problem, engine_build), on_message=bar.update if bar else None)
     finally:
         if bar:

@@ -7,9 +7,9 @@ when it does not. Checked in every run: every applied input lies in the input bo
 the plant state after every successful solve lies in the state box (to the solver's
 bound tolerance).
 
-Starts are independent: they run in spawned worker processes (each builds its own
-controllers from a :class:`ControllerSpec`), and each start gives one record per
-controller. Failed solves are counted by cause (the statuses of both backends map onto
+Starts are independent: they run on local worker processes or on a Dask cluster
+(:mod:`nhcodegen.parallel`; each worker builds its own controllers from a
+:class:`ControllerSpec`), and each start gives one record per controller. Failed solves are counted by cause (the statuses of both backends map onto
 the same causes), so the table says whether a controller fails by infeasibility, by
 the iteration or time limit, or by a numerical error.
 """
@@ -153,9 +153,10 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendulum", starts: int = 100, seed: int = 0,
         steps: int | None = None, workers: int | None = None, progress: bool = False,
-        records: str | Path | None = None) -> dict[str, Any]:
-    """Every controller from every start; ``records``: JSON lines file, one line per (start, controller)."""
-    from .parallel import map_with_progress
+        records: str | Path | None = None, scheduler: str | None = None) -> dict[str, Any]:
+    """Every controller from every start; ``records``: JSON lines file, one line per (start, controller).
+    The starts run on ``workers`` local processes or on the Dask cluster at ``scheduler``."""
+    from .parallel import open_runner
 
     x0s = initial_states(problem, starts, seed)
     steps = problem.steps if steps is None else steps
@@ -167,9 +168,11 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
 
         bar = tqdm(total=starts * len(names), desc="robustness", unit="run")
     try:
-        results = map_with_progress(_run_job, range(starts), workers=workers, initializer=_init,
-                                    initargs=(problem_spec, [specs[n] for n in names], x0s, steps),
-                                    on_message=bar.update if bar else None)
+        with open_runner(workers, scheduler) as runner:
+            workers, where = runner.workers, runner.description
+            results = runner.map(_run_job, range(starts), initializer=_init,
+                                 initargs=(problem_spec, [specs[n] for n in names], x0s, steps),
+                                 on_message=bar.update if bar else None)
     finally:
         if bar:
             bar.close()
@@ -182,7 +185,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
                  for n in names for r in per[n]]
         write_text_atomic(Path(records), "\n".join(lines) + "\n")
     table = {name: summarise(runs) for name, runs in per.items()}
-    return {"problem": problem.name, "starts": starts, "seed": seed, "steps": steps, "workers": workers,
+    return {"problem": problem.name, "starts": starts, "seed": seed, "steps": steps, "workers": workers, "runner": where,
             "bound_tolerance": BOUND_TOLERANCE, "stable_tol": STABLE_TOL, "table": table,
             "agreement": backend_agreement(specs, table), "records": None if records is None else str(records), "runs": per}
 
@@ -204,7 +207,7 @@ def backend_agreement(specs: dict[str, ControllerSpec], table: dict[str, Any]) -
 def format_table(r: dict[str, Any]) -> str:
     causes = "".join(f"{CAUSE_LABEL[c]:>7}" for c in CAUSES)
     lines = [f"{r['problem']}: {r['starts']} random initial states (seed {r['seed']}), {r['steps']} steps each, "
-             f"{r['workers']} worker(s)",
+             + (r["runner"] if r.get("runner", "").startswith("Dask") else f"{r['workers']} worker(s)"),
              f"{'controller':<28}{'feasible':>9}{'stabilised':>11}{'median J':>10}  failed solves by cause:{causes}"
              f"{'max ms':>8}{'fail ms':>8}{'it ok':>6}  bounds held"]
     for name, t in r["table"].items():
@@ -243,7 +246,7 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
                 build_dir = out_dir / f"{problem.name}_{name}_{h}_{t}"
                 build(BuildSettings(name, h, t, problem_spec, net), build_dir)
                 compile_module(build_dir)  # once here, not in every worker
-                build_dir = str(build_dir)
+                build_dir = str(build_dir.absolute())  # workers (a cluster's too) may run elsewhere
             s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time)
             specs[s.label] = s
     return specs

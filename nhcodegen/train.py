@@ -27,7 +27,7 @@ from . import variants
 from .dataset import Dataset, load_dataset
 from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
-from .parallel import map_with_progress
+from .parallel import open_runner
 from .network import MLP
 from .problem import Problem, as_problem, check_same_problem
 
@@ -167,7 +167,8 @@ def rank_key(closed_loop: dict[str, Any]) -> tuple:
 _W: dict[str, Any] = {}
 
 
-def _init(data_path: str, queue) -> None:
+def init_worker(data_path: str, queue) -> None:
+    """A worker's state for :func:`seed_job`: the data set and its problem, loaded once."""
     data = load_dataset(data_path)
     _W.update(data=data, problem=data.problem(), queue=queue)
 
@@ -200,7 +201,8 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
             "metrics": metrics, "closed_loop": cl, "train_seconds": seconds}
 
 
-def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
+def seed_job(args: tuple[TrainSpec, int]) -> dict[str, Any]:
+    """One seed on a worker set up by :func:`init_worker`; epochs are reported on its queue."""
     spec, seed = args
     data, problem, queue = _W["data"], _W["problem"], _W["queue"]
     last = [0]
@@ -215,9 +217,10 @@ def _train_seed(args: tuple[TrainSpec, int]) -> dict[str, Any]:
 
 def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
           workers: int | None = None, progress: bool = True, command: str | None = None,
-          problem: Problem | str | None = None) -> dict[str, Any]:
+          problem: Problem | str | None = None, scheduler: str | None = None) -> dict[str, Any]:
     """Train ``seeds`` networks on a data set; the problem comes from the data set itself
-    (``problem``, if given, must be the same one)."""
+    (``problem``, if given, must be the same one). The seeds run on ``workers`` local processes
+    or on the Dask cluster at ``scheduler`` (:mod:`nhcodegen.parallel`)."""
     spec.check()
     if seeds < 1 or not 1 <= keep <= seeds:
         raise NhError(f"seeds {seeds} keep {keep}: need 1 <= keep <= seeds", args_named=("seeds", "keep"))
@@ -245,8 +248,10 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
         bar.set_postfix(loss=f"{min(losses.values()):.2e}")
 
     try:
-        results = map_with_progress(_train_seed, [(spec, s) for s in range(seeds)], workers=workers, initializer=_init,
-                                    initargs=(str(data_path),), on_message=show if bar else None)
+        with open_runner(workers, scheduler) as runner:
+            workers = runner.workers
+            results = runner.map(seed_job, [(spec, s) for s in range(seeds)], initializer=init_worker,
+                                 initargs=(str(Path(data_path).absolute()),), on_message=show if bar else None)
     except BaseException:
         if created:  # a failed or interrupted run leaves no empty output directory
             with contextlib.suppress(OSError):

@@ -150,7 +150,7 @@ def test_table3_cells_recomputed_from_json(quick):
         else:
             steps = sorted({r["summary"]["first_failure_step"] for r in first if not r["summary"]["feasible"]})
             assert row["ours feasibility"] == f"infeasible {len(first) - feasible}/{len(first)} (steps {', '.join(map(str, steps))})"
-        stab = sum(r["summary"]["feasible"] and r["summary"]["final_state_norm"] < 0.1 for r in first)
+        stab = sum(r["summary"]["feasible"] and r["summary"]["final_state_norm"] < STABILISED_TOL for r in first)
         assert row["stabilised"] == f"{stab}/{len(first)}"
         for col, key in (("max input viol. (nets)", "max_input_violation"), ("max state viol. (nets)", "max_state_violation")):
             worst = max(r["summary"][key] for r in sel)
@@ -238,7 +238,8 @@ def test_rerun_is_served_from_the_cache(quick):
 def test_prior_work_reused_only_when_provably_the_same(quick, tmp_path):
     from nhcodegen.dataset import load_dataset
     from nhcodegen.network import load_network
-    from nhcodegen.reproduce import QUICK, LocalRunner, Study
+    from nhcodegen.parallel import LocalRunner
+    from nhcodegen.reproduce import QUICK, Study
 
     out, rep, _ = quick
     prior = tmp_path / "prior"
