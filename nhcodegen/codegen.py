@@ -155,21 +155,17 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME) -> dict[str, ca.Func
     return fns
 
 
-_FUNCTION_DEFINITION = re.compile(r"^(?!\s)(?!#)[A-Za-z_][\w \*]*\b\w+\(([^()]*)\)\s*\{\s*$")
-
-
-def silence_unused_parameters(text: str) -> str:
-    """CasADi's C passes (arg, res, iw, w, mem) to every function whether it uses them or
-    not; under -Wextra -Werror that fails. Cast every parameter to void at the top of
-    each function definition (a no-op for the compiler, so the code is unchanged)."""
-    out = []
-    for line in text.splitlines(keepends=True):
-        out.append(line)
-        m = _FUNCTION_DEFINITION.match(line)
-        if m and m.group(1).strip() not in ("", "void"):
-            names = [re.findall(r"\w+", param)[-1] for param in m.group(1).split(",")]
-            out.append("  " + " ".join(f"(void){n};" for n in names) + "\n")
-    return "".join(out)
+# CasADi's C passes (arg, res, iw, w, mem) to every function whether it uses them or not, and
+# has no code-generation option to mark them unused; under -Wextra -Werror that fails. CMake
+# compiles the file with -Wno-unused-parameter (FUNCTIONS_C_FLAGS); this prelude makes the same
+# exception inside the file, so that a user compiling it with their own -Wall -Wextra -Werror
+# flags gets no error either, and every other warning stays on. CasADi's text is not edited.
+FUNCTIONS_C_FLAGS = ("-Wno-unused-parameter",)
+FUNCTIONS_PRELUDE = """/* nhcodegen: CasADi's functions take (arg, res, iw, w, mem) whether they use them or not */
+#if defined(__GNUC__)
+#pragma GCC diagnostic ignored "-Wunused-parameter"
+#endif
+"""
 
 
 # CasADi's dense product z += x y for column-major x, as it writes it and as we reorder it: the
@@ -205,7 +201,7 @@ def export_functions(ocp: OCP, out_dir: Path, name: str = DEFAULT_NAME) -> dict[
         cg.add(fn)
     cg.generate(str(out_dir) + "/")
     source = out_dir / f"{name}_functions.c"
-    source.write_text(contiguous_dense_products(silence_unused_parameters(source.read_text())))
+    source.write_text(FUNCTIONS_PRELUDE + contiguous_dense_products(source.read_text()))
     jac = fns[f"{name}_nlp_jac_g"].sparsity_out(1)
     hess = fns[f"{name}_nlp_hess_l"].sparsity_out(0)
     if not hess.is_triu():
@@ -287,7 +283,7 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: st
         "nnz_hess": exported["nnz_hess"], "hess_row": c_int_array(exported["hess_row"]), "hess_col": c_int_array(exported["hess_col"]),
         "sz_arg": exported["sz_arg"], "sz_res": exported["sz_res"], "sz_iw": exported["sz_iw"], "sz_w": exported["sz_w"],
         **{k: exported[k] for k in ("step_sz_arg", "step_sz_res", "step_sz_iw", "step_sz_w")},
-        "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
+        "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS, "functions_c_flags": FUNCTIONS_C_FLAGS,
         "x0_bound_tol": c_double(X0_BOUND_TOL), "x0_solver_margin": c_double(X0_SOLVER_MARGIN), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
         "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
@@ -362,7 +358,8 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
         "name": settings.name, "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
         "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
         "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)],
-        "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
+        "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS, "functions_c_flags": FUNCTIONS_C_FLAGS,
+        "functions_prelude": FUNCTIONS_PRELUDE,
         "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
         "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
     }
@@ -386,6 +383,6 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
                                                  "file": NETWORK_FILE,
                                                  "train_command": network.metadata.get("train_command"),
                                                  "data_hash": network.metadata.get("data_hash")},
-        "c_flags": list(C_FLAGS), "cxx_flags": list(CXX_FLAGS),
+        "c_flags": list(C_FLAGS), "cxx_flags": list(CXX_FLAGS), "functions_c_flags": list(FUNCTIONS_C_FLAGS),
         "files": {f: hashlib.sha256((out_dir / f).read_bytes()).hexdigest() for f in sorted(files)},
     }

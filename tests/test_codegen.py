@@ -68,6 +68,24 @@ def test_sources_compile_warning_free(nh_sources, source, tmp_path):
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
 
 
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+def test_casadi_output_compiles_under_strict_flags_unedited(nh_sources, cc, tmp_path):
+    """CasADi's text is kept as written (no casts inserted): one prelude marks its unused
+    parameters as such, for CMake's flags and for a user's own -Wextra -Werror alike."""
+    text = (nh_sources / "nhmpc_functions.c").read_text()
+    assert text.startswith(codegen.FUNCTIONS_PRELUDE)
+    assert not re.search(r"^\s*\(void\)\w+;", text, re.M)  # no parameter cast to void
+    casadi_part = tmp_path / "casadi_only.c"
+    casadi_part.write_text(text[len(codegen.FUNCTIONS_PRELUDE):])
+    check = [cc, *STRICT, "-fsyntax-only", "-I", str(nh_sources)]  # the warnings, without the optimiser's time
+    without = subprocess.run([*check, str(casadi_part)], capture_output=True, text=True)
+    assert without.returncode != 0 and "unused-parameter" in without.stderr  # the prelude is what makes it pass
+    proc = subprocess.run([*check, str(nh_sources / "nhmpc_functions.c")], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    cmake = (nh_sources / "CMakeLists.txt").read_text()
+    assert "nhmpc_functions.c PROPERTIES COMPILE_OPTIONS \"-Wno-unused-parameter\"" in cmake
+
+
 def _call(lib, name, fn, inputs):
     """Call a CasADi-generated C function through ctypes with CasADi's calling convention."""
     dbl_p = ctypes.POINTER(ctypes.c_double)
