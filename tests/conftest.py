@@ -1,4 +1,8 @@
+import functools
+import hashlib
+import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -24,30 +28,107 @@ def pendulum():
     return load_problem("pendulum")
 
 
+# ---- artefacts shared by the whole run -------------------------------------------------
+# pytest-xdist gives each worker its own session, so a plain session fixture would build once
+# per worker. These are made once per suite run, by whichever worker asks first, under a file
+# lock in the directory all workers share (xdist's pattern: the parent of each worker's base
+# temporary directory), and keyed on the arguments and the content of every source file they
+# are made from, so that no artefact of other code is ever served.
+SOURCES = ("nhcodegen", "templates", "c_runtime", "cmake")
+
+
+@functools.lru_cache(maxsize=None)
+def source_digest() -> str:
+    h = hashlib.sha256()
+    for top in SOURCES:
+        for path in sorted((REPO / top).rglob("*")):
+            if path.is_file() and "__pycache__" not in path.parts:
+                h.update(str(path.relative_to(REPO)).encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+def shared(tmp_path_factory, name: str, make, *args) -> Path:
+    """``make(path)`` once per suite run for ``args`` and this source tree; the path it filled."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared"
+    root.mkdir(exist_ok=True)
+    key = hashlib.sha256(json.dumps([name, [str(a) for a in args], source_digest()]).encode()).hexdigest()[:16]
+    path, done = root / f"{name}-{key}", root / f"{name}-{key}.done"
+    with FileLock(str(root / f"{name}-{key}.lock")):
+        if not done.exists():
+            shutil.rmtree(path, ignore_errors=True)  # what a failed attempt left
+            make(path)
+            done.touch()
+    return path
+
+
+def _build(*args):
+    def make(out):
+        from nhcodegen.bind import compile_module
+
+        run_cli("build", *args, "-o", out, check=True)
+        compile_module(out)  # its cffi module too, now: no test compiles one into the shared directory
+    return make
+
+
+def _simulate_json(*args):
+    def make(out):
+        out.mkdir()
+        (out / "summary.json").write_text(run_cli("simulate", *args, "--json", check=True).stdout)
+    return make
+
+
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory):
     """A small Phi_gamma data set (the same code as the paper-size run)."""
     from nhcodegen.dataset import DataSpec, generate
 
-    path = tmp_path_factory.mktemp("data") / "small.npz"
-    generate(DataSpec("pendulum", 8, 22, 0.25, 600, 200, 3), path, workers=2, progress=False)
-    return path
+    def make(out):
+        out.mkdir()
+        generate(DataSpec("pendulum", 8, 22, 0.25, 600, 200, 3), out / "small.npz", workers=2, progress=False)
+
+    return shared(tmp_path_factory, "small_dataset", make) / "small.npz"
 
 
 @pytest.fixture(scope="session")
 def nh_build(tmp_path_factory):
-    """The default (8, 22) neural horizon controller, built with the shipped network."""
-    out = tmp_path_factory.mktemp("builds") / "nh"
-    run_cli("build", "--horizon", 8, "--tail", 22, "-o", out, check=True)
-    return out
+    """The default (8, 22) neural horizon controller, built with the shipped network (read-only: copy it to change it)."""
+    args = ("--horizon", 8, "--tail", 22)
+    return shared(tmp_path_factory, "nh_build", _build(*args), *args)
 
 
 @pytest.fixture(scope="session")
 def short_build(tmp_path_factory):
-    """The short M = 8 controller: the cheapest build, with the same C API."""
-    out = tmp_path_factory.mktemp("builds") / "short"
-    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, check=True)
-    return out
+    """The short M = 8 controller: the cheapest build, with the same C API (read-only: copy it to change it)."""
+    args = ("--controller", "short", "--horizon", 8)
+    return shared(tmp_path_factory, "short_build", _build(*args), *args)
+
+
+def _reference_loop(tmp_path_factory, name, *args):
+    path = shared(tmp_path_factory, name, _simulate_json(*args), *args)
+    return json.loads((path / "summary.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def baseline_loop(tmp_path_factory):
+    """The paper's baseline N = 30, pure Python, 250 steps: ``simulate --json``'s summary."""
+    return _reference_loop(tmp_path_factory, "baseline_loop", "--controller", "baseline", "--horizon", 30,
+                           "--backend", "python", "--steps", 250)
+
+
+@pytest.fixture(scope="session")
+def short_loop(tmp_path_factory):
+    """The short horizon M = 8, pure Python, 250 steps (it fails at step 69)."""
+    return _reference_loop(tmp_path_factory, "short_loop", "--controller", "short", "--horizon", 8,
+                           "--backend", "python", "--steps", 250)
+
+
+@pytest.fixture(scope="session")
+def nh_python_loop(tmp_path_factory):
+    """The (8, 22) neural horizon controller with the shipped network, pure Python, the problem's steps."""
+    return _reference_loop(tmp_path_factory, "nh_python_loop", "--controller", "nh", "--horizon", 8, "--tail", 22)
 
 
 def pytest_report_header(config):

@@ -30,14 +30,11 @@ def cross_tools():
 
 
 @pytest.fixture(scope="module")
-def builds(cross_tools, tmp_path_factory):
-    """The short M = 8 controller (quick to compile), once for arm64 and once for the host."""
-    root = tmp_path_factory.mktemp("aarch64")
-    out = {}
-    for target in (TARGET, "native"):
-        out[target] = root / target
-        run_cli("build", "--controller", "short", "--horizon", 8, "--target", target, "-o", out[target], "--json",
-                check=True, timeout=300)
+def builds(cross_tools, short_build, tmp_path_factory):
+    """The short M = 8 controller (quick to compile) for arm64, and the suite's host build of it."""
+    out = {TARGET: tmp_path_factory.mktemp("aarch64") / TARGET, "native": short_build}
+    run_cli("build", "--controller", "short", "--horizon", 8, "--target", TARGET, "-o", out[TARGET], "--json",
+            check=True, timeout=300)
     return out
 
 

@@ -115,9 +115,9 @@ def test_dual_warm_start_same_loop_fewer_iterations(short_build, pendulum):
     assert dual.iterations.sum() < primal.iterations.sum()
 
 
-def test_simulate_backend_c_matches_python(nh_build):
+def test_simulate_backend_c_matches_python(nh_build, nh_python_loop):
     c = json.loads(run_cli("simulate", "--backend", "c", "--build", nh_build, "--json", check=True).stdout)
-    py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
+    py = nh_python_loop
     assert c["backend"] == "c" and c["controller"] == "nh" and c["feasible"]
     assert c["steps_taken"] == py["steps_taken"] == 250
     assert abs(c["cost"] - py["cost"]) / py["cost"] < 1e-7  # measured: 1.4e-9 (C as built vs the Python primal warm start)

@@ -9,20 +9,13 @@ SUMMARY_KEYS = {"controller", "backend", "horizon", "tail", "steps", "steps_take
                 "cost", "solve_ms", "iterations", "max_bound_violation", "final_state"}
 
 
-def test_simulate_baseline_json_paper_figures():
-    proc = run_cli("simulate", "--controller", "baseline", "--horizon", 30, "--backend", "python", "--steps", 250, "--json", check=True)
-    s = json.loads(proc.stdout)
-    assert SUMMARY_KEYS <= s.keys()
-    assert set(s["solve_ms"]) >= {"median", "p95", "max", "mean"} and set(s["iterations"]) >= {"total", "max"}
-    assert s["feasible"] and s["steps_taken"] == 250
-    assert abs(s["cost"] - 105.23) < 0.05
-    assert max(abs(v) for v in s["final_state"]) < 0.01
-
-
-def test_simulate_short_json_paper_figures():
-    s = json.loads(run_cli("simulate", "--controller", "short", "--horizon", 8, "--backend", "python", "--steps", 250, "--json", check=True).stdout)
-    assert not s["feasible"] and s["first_failure_step"] == 69
-    assert abs(s["cost"] - 203.67) < 0.05
+def test_simulate_json_summary(baseline_loop, short_loop):
+    """``simulate --json`` (conftest runs it once for the suite; tests/test_closed_loop.py checks the paper's figures)."""
+    for s, controller in ((baseline_loop, "baseline"), (short_loop, "short")):
+        assert SUMMARY_KEYS <= s.keys()
+        assert set(s["solve_ms"]) >= {"median", "p95", "max", "mean"} and set(s["iterations"]) >= {"total", "max"}
+        assert s["controller"] == controller and s["backend"] == "python" and s["steps"] == 250
+        assert s["solve_ms"]["n"] == s["steps_taken"] + (0 if s["feasible"] else 1)
 
 
 def test_simulate_text_summary_and_plot(tmp_path):

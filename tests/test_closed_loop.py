@@ -8,23 +8,21 @@ from nhcodegen.ocp import OCP, OCPSpec
 from nhcodegen.simulate import run_closed_loop
 
 
-def test_baseline_swings_up_with_paper_cost(pendulum):
-    r = run_closed_loop(pendulum, PythonMPC(OCP(pendulum, OCPSpec("baseline", 30))))
-    s = r.summary()
+def test_baseline_swings_up_with_paper_cost(baseline_loop):
+    s = baseline_loop  # conftest: the closed loop of `simulate --controller baseline --horizon 30`
     assert s["feasible"] and s["steps_taken"] == 250
-    assert abs(s["cost"] - 105.23) < 0.05
-    assert np.abs(r.states[-1]).max() < 0.01
+    assert abs(s["cost"] - 105.23) < 0.005  # the paper's two decimals (measured 105.2256)
+    assert max(abs(v) for v in s["final_state"]) < 0.01
     assert s["max_input_violation"] == 0.0
     assert s["max_state_violation"] < 1e-6
 
 
-def test_short_horizon_fails_at_step_69(pendulum):
-    r = run_closed_loop(pendulum, PythonMPC(OCP(pendulum, OCPSpec("short", 8))))
-    assert not r.feasible
-    assert r.first_failure_step == 69
-    assert abs(r.first_failure_step * pendulum.ts - 1.38) < 1e-9
-    assert abs(r.cost - 203.67) < 0.05
-    assert r.steps_taken == 69 and len(r.states) == 70
+def test_short_horizon_fails_at_step_69(short_loop):
+    s = short_loop
+    assert not s["feasible"]
+    assert s["first_failure_step"] == 69 and s["steps_taken"] == 69
+    assert abs(s["first_failure_time"] - 1.38) < 1e-9
+    assert abs(s["cost"] - 203.67) < 0.005  # the paper's two decimals
 
 
 class Scripted:

@@ -3,6 +3,7 @@
 import ctypes
 import json
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -201,16 +202,18 @@ def test_build_produces_the_files(nh_build):
     assert "#define NHMPC_TAIL 22" in header and "#define NHMPC_M 8" in header
 
 
-def test_unchanged_input_skips_and_force_rebuilds_identically(nh_build):
-    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", nh_build, "--json", check=True)
+def test_unchanged_input_skips_and_force_rebuilds_identically(nh_build, tmp_path):
+    own = tmp_path / "nh"  # the shared build stays as it is: other test files use it meanwhile
+    shutil.copytree(nh_build, own, ignore=shutil.ignore_patterns("_cffi"))
+    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", own, "--json", check=True)
     assert json.loads(proc.stdout)["skipped"] is True
-    before = {p.name: p.read_bytes() for p in nh_build.iterdir() if p.suffix in (".c", ".h", ".txt") or p.name == "manifest.json"}
-    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", nh_build, "--force", "--json", check=True)
+    before = {p.name: p.read_bytes() for p in own.iterdir() if p.suffix in (".c", ".h", ".txt") or p.name == "manifest.json"}
+    proc = run_cli("build", "--horizon", 8, "--tail", 22, "-o", own, "--force", "--json", check=True)
     assert json.loads(proc.stdout)["skipped"] is False
     for name, data in before.items():
         if name == "manifest.json":
             continue
-        assert (nh_build / name).read_bytes() == data, name
+        assert (own / name).read_bytes() == data, name
 
 
 def test_failed_build_leaves_nothing(tmp_path, monkeypatch):
@@ -237,7 +240,7 @@ def test_unwritable_output(tmp_path):
     assert proc.returncode == 1 and "cannot create the output directory" in proc.stderr
 
 
-def test_firmware_example_and_ctest(nh_build, tmp_path):
+def test_firmware_example_and_ctest(nh_build, nh_python_loop, tmp_path):
     """The top-level CMake builds the runtime, the generated controller and the firmware example; ctest runs them."""
     bdir = tmp_path / "cmake"
     subprocess.run(["cmake", "-S", str(REPO), "-B", str(bdir), f"-DNHMPC_BUILD_DIR={nh_build}"], check=True, capture_output=True)
@@ -250,7 +253,7 @@ def test_firmware_example_and_ctest(nh_build, tmp_path):
     assert summary["feasible"] == "1" and int(summary["steps_taken"]) == 250
     assert float(summary["final_state_inf_norm"]) < 0.01
     # the same network in the pure-Python nh controller
-    py = json.loads(run_cli("simulate", "--controller", "nh", "--horizon", 8, "--tail", 22, "--json", check=True).stdout)
+    py = nh_python_loop
     assert abs(float(summary["cost"]) - py["cost"]) / py["cost"] < 1e-7  # measured: equal to 1e-9
 
 
