@@ -1,4 +1,5 @@
-"""Build targets: ``native`` (the host) and ``aarch64-linux-gnu`` (64-bit ARM Linux).
+"""Build targets: ``native`` (the host), ``aarch64-linux-gnu`` (64-bit ARM Linux) and
+``cortex-m7`` (bare metal: a firmware image for qemu's MPS2 AN500, see :mod:`nhcodegen.cortexm`).
 
 A cross build uses Debian's ``gcc-aarch64-linux-gnu`` (and ``g++-``), the CMake toolchain file
 ``cmake/aarch64-linux-gnu.cmake`` and an arm64 sysroot holding IPOPT and its run-time
@@ -36,11 +37,14 @@ class Target:
         return name if self.triple is None else f"{self.triple}-{name}"
 
 
-EM_X86_64, EM_AARCH64 = 62, 183
+EM_X86_64, EM_AARCH64, EM_ARM = 62, 183, 40
 TARGETS = {
     "native": Target("native", None, 0, None),
     "aarch64-linux-gnu": Target("aarch64-linux-gnu", "aarch64-linux-gnu", EM_AARCH64, "cmake/aarch64-linux-gnu.cmake"),
+    # bare metal: no sysroot, no C++; the firmware project baremetal/ makes the image (cortexm.py)
+    "cortex-m7": Target("cortex-m7", "arm-none-eabi", EM_ARM, "cmake/arm-none-eabi-cortex-m7.cmake"),
 }
+BARE_METAL = ("cortex-m7",)
 _BY_MACHINE = {t.elf_machine: t for t in TARGETS.values() if t.triple}
 
 
@@ -80,6 +84,10 @@ def missing(name: str, *, need_qemu: bool = False) -> str | None:
     target = get(name)
     if target.triple is None:
         return None
+    if name in BARE_METAL:
+        from . import cortexm
+
+        return cortexm.missing(need_qemu=need_qemu)
     for compiler in ("gcc", "g++"):
         if shutil.which(target.tool(compiler)) is None:
             return f"cross compiler {target.tool(compiler)} not found: {SETUP_HINT}"
@@ -114,6 +122,11 @@ def describe(name: str) -> dict[str, Any]:
     target = get(name)
     if target.triple is None:
         return {"name": target.name, "triple": None}
+    if name in BARE_METAL:
+        from . import cortexm
+
+        return {"name": target.name, "triple": target.triple, "toolchain_file": target.toolchain, "cpu_flags": list(cortexm.CPU_FLAGS),
+                "machine": cortexm.MACHINE}
     return {"name": target.name, "triple": target.triple, "toolchain_file": target.toolchain, "sysroot": str(sysroot())}
 
 
@@ -152,7 +165,8 @@ def code_size(path: str | Path) -> dict[str, int]:
     target = _BY_MACHINE.get(elf_machine(path), TARGETS["native"])
     tool = target.tool("size")
     if shutil.which(tool) is None:
-        raise NhError(f"{tool} not found: " + (SETUP_HINT if target.triple else "apt-get install binutils"))
+        hint = "run scripts/setup-cortex-m7.sh" if target.name in BARE_METAL else SETUP_HINT
+        raise NhError(f"{tool} not found: " + (hint if target.triple else "apt-get install binutils"))
     proc = subprocess.run([tool, "-B", str(path)], capture_output=True, text=True)
     if proc.returncode != 0:
         raise NhError(f"{tool} {path}: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else 'failed'}")
