@@ -51,6 +51,12 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
         cflags = "-I${prefix}" + (f" -I{include}" if include else "")
         requires = [] if include else ["Requires.private: ipopt"]
         libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm"
+    elif settings.target in targets.BARE_METAL:
+        from .cortexm import CPU_FLAGS
+
+        head[1] = head[1].replace("#   cc ", f"#   {targets.get(settings.target).tool('gcc')} ")
+        cflags = "-I${prefix} " + " ".join(CPU_FLAGS)
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lm"
     else:
         target = targets.get(settings.target)
         head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
@@ -82,6 +88,9 @@ def _check_tools(target: str = "native") -> list[str]:
     """Check the tools a build for ``target`` needs; returns its extra CMake arguments."""
     if shutil.which("cmake") is None:
         raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
+    if target in targets.BARE_METAL:
+        targets.check(target)  # the firmware project (cortexm.py) compiles it: no CMake arguments here
+        return []
     if target != "native":
         return targets.cmake_args(target)  # the cross compiler and the target's IPOPT in its sysroot
     include = Path(os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin"))
@@ -138,6 +147,10 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
     check_output_path(out_dir)
     ocp, network = resolve(settings)
     digest = codegen.input_hash(ocp, settings, network)
+    if settings.target in targets.BARE_METAL:  # the firmware project is part of what is built
+        from .cortexm import firmware_digest
+
+        digest = hashlib.sha256((digest + firmware_digest()).encode()).hexdigest()
     manifest_path = out_dir / "manifest.json"
     built = artifacts(settings.name)
     if not force and manifest_path.is_file() and all((out_dir / a).is_file() for a in built):
@@ -147,6 +160,9 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             old = {}
         if old.get("input_hash") == digest:
             return {"output": str(out_dir), "skipped": True, "input_hash": digest, "seconds": time.perf_counter() - t0}
+    if settings.target in targets.BARE_METAL and getattr(settings, "solver", "ipopt") == "ipopt":
+        raise NhError(f"--target {settings.target}: the IPOPT controller cannot run bare-metal (C++ with MUMPS, allocating in "
+                      "every solve); build the pure-C controller with --solver rti (or sqp)")
     cmake_extra = _check_tools(settings.target)
     if out_dir.exists() and not out_dir.is_dir():
         raise NhError(f"-o {out_dir}: exists and is not a directory")
@@ -161,7 +177,14 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         log = tmp / "build.log"
         build_dir = Path(tempfile.mkdtemp(prefix="nhmpc-cmake-"))
         try:
-            cmake_build(tmp, build_dir, log, extra=cmake_extra)
+            if settings.target in targets.BARE_METAL:  # a firmware image of the tree (baremetal/, cortexm.py)
+                from . import cortexm
+
+                cortexm.build_image(tmp, build_dir, problem=ocp.problem, name=settings.name, payload="controller")
+                shutil.move(build_dir / "fw_config.h", tmp / "fw_config.h")
+                shutil.move(build_dir / "firmware.log", log)
+            else:
+                cmake_build(tmp, build_dir, log, extra=cmake_extra)
             for artifact in built:
                 shutil.copy2(build_dir / artifact, tmp / artifact)
         finally:

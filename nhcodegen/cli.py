@@ -101,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     from .targets import TARGETS
 
     p.add_argument("--target", default="native", choices=tuple(TARGETS),
-                   help="machine to compile for; aarch64-linux-gnu cross-compiles for 64-bit ARM Linux (scripts/setup-aarch64.sh installs its tools)")
+                   help="machine to compile for; aarch64-linux-gnu cross-compiles for 64-bit ARM Linux (scripts/setup-aarch64.sh installs its tools), "
+                   "cortex-m7 makes a bare-metal firmware image of a pure-C controller (--solver rti|sqp; scripts/setup-cortex-m7.sh)")
     p.add_argument("--force", action="store_true", help="rebuild even if the input hash is unchanged")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -114,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="timing, size and memory report of a built controller (Markdown, JSON, PNG)", formatter_class=fmt)
     p.add_argument("build", help="directory made by nhcodegen build")
     p.add_argument("-o", "--output", default=None, help="report directory (default: BUILD/report)")
-    p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu) of the same controller to run under qemu")
+    p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu or cortex-m7) of the same controller to run under qemu")
     _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

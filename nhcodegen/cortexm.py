@@ -48,6 +48,17 @@ def firmware_dir() -> Path:
     return Path(str(resources.files("nhcodegen.baremetal")))
 
 
+def firmware_digest() -> str:
+    """Digest of the firmware project and the toolchain file: a change rebuilds a cortex-m7 tree."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for path in sorted([*firmware_dir().glob("*.[ch]"), *firmware_dir().glob("*.ld"), firmware_dir() / "CMakeLists.txt",
+                        toolchain_file()]):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def toolchain_file() -> Path:
     from importlib import resources
 
@@ -212,8 +223,9 @@ def run(image: str | Path, *, timeout: float | None = 600) -> str:
     return proc.stdout
 
 
-def run_host(program: str | Path, *, timeout: float | None = 600) -> str:
-    proc = subprocess.run([str(program)], capture_output=True, text=True, timeout=timeout)
+def run_host(program: str | Path, args: list[str] | tuple = (), *, timeout: float | None = 600) -> str:
+    """Run a host program (the native reference) the same way: its stdout; exit 0 or 1 only."""
+    proc = subprocess.run([str(program), *args], capture_output=True, text=True, timeout=timeout)
     if proc.returncode not in (0, 1):
         raise NhError(f"{program} exited {proc.returncode}: {proc.stderr.strip()[-200:] or 'no message'}")
     return proc.stdout
@@ -263,3 +275,64 @@ def functions_max_rel_diff(a: dict, b: dict) -> float:
         wb, _ = b[key]
         worst = max(worst, abs(wa - wb) / max(1.0, sa))
     return worst
+
+
+# ---- nhcodegen report --cross ----------------------------------------------------------------
+def cross_section(native_dir: Path, cross_dir: Path) -> dict[str, Any]:
+    """The firmware image of a cortex-m7 build under qemu, twice, beside the native build's
+    main_NAME over the same steps: J, feasibility, instruction counts per solve (and whether two
+    runs counted alike), code and data sizes."""
+    import json
+
+    from .targets import code_size
+
+    man = json.loads((Path(cross_dir) / "manifest.json").read_text())
+    name = man.get("name", "nhmpc")
+    image = Path(cross_dir) / f"main_{name}"
+    runs = [parse(run(image)) for _ in range(2)]
+    emulated = runs[0]
+    steps = configured_steps(Path(cross_dir))  # the native loop runs as many steps as the firmware's
+    native = parse(run_host(Path(native_dir) / f"main_{name}", [str(steps)]))["summary"]
+    cost_n, cost_e = float(native["cost"]), float(emulated["summary"]["cost"])
+    lib, runtime = Path(cross_dir) / f"lib{name}.a", Path(cross_dir) / "libnhmpc_runtime.a"
+    return {
+        "build": str(cross_dir), "target": TARGET, "machine": MACHINE, "steps": steps,
+        "cost_native": cost_n, "cost_qemu": cost_e, "cost_rel_diff": abs(cost_e - cost_n) / max(1e-12, abs(cost_n)),
+        "feasible_native": native.get("feasible") == "1", "feasible_qemu": emulated["summary"].get("feasible") == "1",
+        "final_state_qemu": [float(v) for v in emulated["summary"]["final_state"].split()],
+        "instructions": {**count_stats(emulated["counts"]), "init": int(emulated["summary"].get("init_instructions", 0)),
+                         "identical_in_two_runs": runs[0]["counts"] == runs[1]["counts"]},
+        "iterations": {"total": int(sum(it for _, it in emulated["solves"])),
+                       "max": int(max((it for _, it in emulated["solves"]), default=0))},
+        "sizes": {"libnhmpc_a": code_size(lib), "libnhmpc_runtime_a": code_size(runtime) if runtime.is_file() else None,
+                  "image": code_size(image), "libnhmpc_a_bytes": lib.stat().st_size},
+        "cpu_flags": list(CPU_FLAGS), "c_flags": man.get("c_flags"),
+        "qemu_command": " ".join(qemu_command(image.name)),
+        "note": (f"instruction counts from qemu -icount shift=0 (1 virtual ns per instruction) read by the board's 25 MHz "
+                 f"CMSDK timer around each solve: multiples of {INSTRUCTIONS_PER_TICK}, not cycles of a real Cortex-M7 "
+                 "(no caches, no pipeline, every instruction counts 1)"),
+    }
+
+
+def configured_steps(tree: Path) -> int:
+    """The closed-loop steps a firmware image was built with (its fw_config.h)."""
+    m = re.search(r"^#define FW_STEPS (\d+)$", (Path(tree) / "fw_config.h").read_text(), re.M)
+    if m is None:
+        raise NhError(f"{tree}: no FW_STEPS in fw_config.h; rebuild with nhcodegen build --target {TARGET} --force")
+    return int(m.group(1))
+
+
+def markdown(x: dict[str, Any]) -> list[str]:
+    """The report's section on a cortex-m7 build."""
+    ins, s = x["instructions"], x["sizes"]
+    rows = [("libnhmpc.a", s["libnhmpc_a"]), *([("libnhmpc_runtime.a", s["libnhmpc_runtime_a"])] if s["libnhmpc_runtime_a"] else []),
+            ("firmware image", s["image"])]
+    return [f"## {x['target']} (bare metal, qemu {x['machine']}; build {x['build']})", "",
+            f"Firmware image under `{x['qemu_command']}`, {x['steps']} steps: J = {x['cost_qemu']:.12g} against "
+            f"{x['cost_native']:.12g} natively (relative difference {x['cost_rel_diff']:.1e}); feasible {x['feasible_qemu']}.", "",
+            f"Instructions per solve: median {ins['median']:.0f}, max {ins['max']} (first solve {ins['first']}; after it median "
+            f"{ins['median_after_first']:.0f}, max {ins['max_after_first']}); NAME_init {ins['init']}; two runs counted "
+            f"{'identically' if ins['identical_in_two_runs'] else 'DIFFERENTLY'}.", "",
+            "| cortex-m7 size | text | data | bss |", "|---|---|---|---|",
+            *[f"| {label} | {v['text']} | {v['data']} | {v['bss']} |" for label, v in rows], "",
+            f"Flags: `{' '.join(x['cpu_flags'])} {' '.join(x['c_flags'] or [])}`. {x['note']}.", ""]

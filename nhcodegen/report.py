@@ -92,6 +92,12 @@ def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, An
             "note": "times under qemu user-mode emulation on this x86 machine are not target timings"}
 
 
+def _target_of(build_dir: Path) -> str:
+    from .bind import read_manifest
+
+    return read_manifest(build_dir).get("target", {}).get("name", "native")
+
+
 def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, title: str) -> list[str]:
     import matplotlib
 
@@ -163,7 +169,12 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
                        "The two controllers run interleaved in one process; ratios are per step.",
     }
     if cross is not None:
-        result["cross"] = cross_section(build_dir, Path(cross), result["steps"])
+        from . import cortexm, targets
+
+        if _target_of(Path(cross)) in targets.BARE_METAL:  # a firmware image: its own closed loop, its counts
+            result["cross"] = cortexm.cross_section(build_dir, Path(cross))
+        else:
+            result["cross"] = cross_section(build_dir, Path(cross), result["steps"])
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -209,7 +220,11 @@ def markdown(r: dict[str, Any]) -> str:
     else:
         lines += [f"Memory: not measured ({mem.get('reason')}).", ""]
     x = r.get("cross")
-    if x:
+    if x and "instructions" in x:  # a bare-metal image
+        from .cortexm import markdown as cortexm_markdown
+
+        lines += cortexm_markdown(x)
+    elif x:
         s = x["sizes"]
         lines += [f"## {x['target']} (cross build {x['build']})", "",
                   f"main_nhmpc under qemu-aarch64, {x['steps']} steps: J = {x['cost_qemu']:.10f} against {x['cost_native']:.10f} "
