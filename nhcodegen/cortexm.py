@@ -336,3 +336,49 @@ def markdown(x: dict[str, Any]) -> list[str]:
             "| cortex-m7 size | text | data | bss |", "|---|---|---|---|",
             *[f"| {label} | {v['text']} | {v['data']} | {v['bss']} |" for label, v in rows], "",
             f"Flags: `{' '.join(x['cpu_flags'])} {' '.join(x['c_flags'] or [])}`. {x['note']}.", ""]
+
+
+def probe(build_dir: str | Path, out_dir: str | Path) -> dict[str, Any]:
+    """The functions payload of a build on the target and on the host: the largest difference of
+    their outputs, and the target's instruction counts (two runs)."""
+    from .bind import build_name, build_problem, read_manifest
+    from .targets import code_size
+
+    build_dir, out_dir = Path(build_dir), Path(out_dir)
+    man = read_manifest(build_dir)
+    problem, name = build_problem(build_dir, man), build_name(man)
+    arm = build_image(build_dir, out_dir / TARGET, problem=problem, name=name, payload="functions")
+    host = build_image(build_dir, out_dir / "host", problem=problem, name=name, payload="functions", host=True)
+    runs = [parse(run(arm["image"])) for _ in range(2)]
+    native = parse(run_host(host["image"]))
+    return {"build": str(build_dir), "functions": sorted({fn for _, fn in runs[0]["functions"]}), "steps": PROBE_STEPS,
+            "max_rel_diff_target_host": functions_max_rel_diff(runs[0]["functions"], native["functions"]),
+            "final_state_equal": runs[0]["summary"]["final_state"] == native["summary"]["final_state"],
+            "instructions_per_evaluation": count_stats(runs[0]["counts"]),
+            "identical_in_two_runs": runs[0]["counts"] == runs[1]["counts"],
+            "sizes": {"library": code_size(arm["library"]), "image": code_size(arm["image"])}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m nhcodegen.cortexm probe BUILD_DIR OUT_DIR``: a build's CasADi functions on the
+    Cortex-M7 under qemu against the host (JSON); ``run IMAGE``: a firmware image's output."""
+    import json
+    import sys
+
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        if len(argv) == 3 and argv[0] == "probe":
+            print(json.dumps(probe(argv[1], argv[2]), indent=2))
+            return 0
+        if len(argv) == 2 and argv[0] == "run":
+            sys.stdout.write(run(argv[1], timeout=None))
+            return 0
+    except NhError as exc:
+        print(f"nhcodegen.cortexm: error: {exc}", file=sys.stderr)
+        return 1
+    print(main.__doc__.replace("``", ""), file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

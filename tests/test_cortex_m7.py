@@ -7,6 +7,7 @@ No wall clock anywhere: the counts are qemu's virtual instruction clock.
 """
 
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -23,11 +24,15 @@ def bare_metal_tools():
         pytest.skip(f"bare-metal tools not installed ({reason}); install them with: bash scripts/setup-cortex-m7.sh")
 
 
-@pytest.fixture(scope="module")
-def short_build(tmp_path_factory):
-    """The short M = 8 pendulum controller (quick to generate and compile), native."""
-    out = tmp_path_factory.mktemp("m7") / "short"
-    run_cli("build", "--controller", "short", "--horizon", 8, "-o", out, "--json", check=True, timeout=300)
+MODELS = {"pendulum": ("--horizon", 8), "quadrotor": ("--problem", Path(__file__).parents[1] / "examples/models/planar_quadrotor.py")}
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def short_build(request, tmp_path_factory):
+    """The short controller (quick to generate and compile), native: the pendulum (M = 8) and the
+    planar quadrotor (6 states, 2 inputs, hover at a non-zero u_ref)."""
+    out = tmp_path_factory.mktemp("m7") / request.param
+    run_cli("build", "--controller", "short", *MODELS[request.param], "-o", out, "--json", check=True, timeout=300)
     return out
 
 
@@ -100,3 +105,11 @@ def test_missing_tools_are_a_one_line_hint(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")
     reason = targets.missing("cortex-m7")
     assert reason is not None and "scripts/setup-cortex-m7.sh" in reason
+
+
+def test_build_for_bare_metal_refuses_the_ipopt_controller(tmp_path):
+    proc = run_cli("build", "--controller", "short", "--horizon", 8, "--target", "cortex-m7", "-o", tmp_path / "out")
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot run bare-metal" in lines[0] and "--solver rti" in lines[0], proc.stderr
+    assert not (tmp_path / "out").exists()
