@@ -3,7 +3,7 @@
 # gcc-arm-none-eabi (with its binutils: arm-none-eabi-size), newlib for it (libnewlib-arm-none-eabi:
 # the hard-float Cortex-M7 multilib and librdimon, semihosting) and qemu-system-arm (the MPS2 AN500
 # board that runs the image). Then a check: a probe image prints through semihosting under qemu
-# and its instruction count (-icount shift=0, see baremetal/board.h) is the same in two runs.
+# (its FPU reporting double precision) and its instruction count (-icount shift=0, see baremetal/board.h) is the same in two runs.
 # Safe to run again: installed packages are skipped; the check takes about a second.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,7 +39,9 @@ int main(void)
     board_init();
     t0 = board_ticks();
     for (i = 0; i < 1000; ++i) x = sin(x) + 0.5;
-    printf("probe %.6f %lu\n", x, (unsigned long)board_instructions(t0, board_ticks()));
+    /* MVFR0[11:8] = 2: the FPU does double precision (FPv5-D16) */
+    printf("probe %.6f %lu dp%lu\n", x, (unsigned long)board_instructions(t0, board_ticks()),
+           (unsigned long)((*(volatile uint32_t *)0xE000EF40u >> 8) & 0xFu));
     return 0;
 }
 C
@@ -50,7 +52,7 @@ run() { timeout 60 qemu-system-arm -M mps2-an500 -display none -monitor none -se
     -semihosting-config enable=on,target=native -icount shift=0,sleep=off -kernel "$probe/probe.elf"; }
 first=$(run); second=$(run)
 case "$first" in
-    "probe "*) ;;
+    "probe "*" dp2") ;;
     *) echo "setup-cortex-m7: error: the probe image printed '$first' under qemu-system-arm -M mps2-an500" >&2; exit 1 ;;
 esac
 [ "$first" = "$second" ] || { echo "setup-cortex-m7: error: two runs counted differently ('$first', '$second')" >&2; exit 1; }
