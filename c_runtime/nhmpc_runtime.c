@@ -4,7 +4,14 @@
 
 #include <math.h>
 #include <string.h>
+/* ---- platform: the only clock of the runtime --------------------------------------
+ * POSIX clock_gettime by default. A target without it (bare-metal newlib) defines
+ * NHMPC_WALL_CLOCK to an expression of type double in seconds, e.g.
+ * -DNHMPC_WALL_CLOCK=board_seconds() (declared in a header passed with -include), or to 0.0
+ * (then max_wall_time never fires and solve_time reads 0). */
+#ifndef NHMPC_WALL_CLOCK
 #include <time.h>
+#endif
 
 int nhmpc_status_from_ipopt(int ipopt_status)
 {
@@ -56,9 +63,13 @@ const char *nhmpc_status_name(int status)
 
 double nhmpc_wall_time(void)
 {
+#ifdef NHMPC_WALL_CLOCK
+    return NHMPC_WALL_CLOCK;
+#else
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#endif
 }
 
 double nhmpc_clip(double v, double lo, double hi)

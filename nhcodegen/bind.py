@@ -155,8 +155,10 @@ def compile_module(build_dir: str | Path):
 
         ffi = cffi.FFI()
         ffi.cdef(files["cdef"].read_text())
-        ffi.set_source(name, f'#include "{files["header"].name}"', include_dirs=[str(build_dir), *ipopt_include_dirs()],
-                       extra_objects=archives, libraries=["ipopt", "stdc++", "m"])
+        pure_c = man["ocp"].get("solver", "ipopt") != "ipopt"  # rti / sqp: no IPOPT, no C++
+        ffi.set_source(name, f'#include "{files["header"].name}"',
+                       include_dirs=[str(build_dir), *([] if pure_c else ipopt_include_dirs())],
+                       extra_objects=archives, libraries=["m"] if pure_c else ["ipopt", "stdc++", "m"])
         work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
         try:
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))

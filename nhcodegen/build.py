@@ -44,7 +44,10 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
             f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{files['pkg_config']}) -o app",
             "prefix=${pcfiledir}"]
     requires = []
-    if settings.target == "native":
+    if settings.solver != "ipopt":  # pure C: the controller, its runtime (QP solver, MLP kernel) and libm
+        cflags = "-I${prefix}"
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lm"
+    elif settings.target == "native":
         # IPOPT's include directory from its own ipopt.pc (Requires.private: its Cflags, not its
         # private link dependencies); -lipopt alone links it. NHMPC_IPOPT_INCLUDE_DIR overrides.
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR")
@@ -78,10 +81,12 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     return OCP(problem, spec, network), network
 
 
-def _check_tools(target: str = "native") -> list[str]:
+def _check_tools(target: str = "native", solver: str = "ipopt") -> list[str]:
     """Check the tools a build for ``target`` needs; returns its extra CMake arguments."""
     if shutil.which("cmake") is None:
         raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
+    if solver != "ipopt":  # pure C99: no IPOPT headers needed
+        return targets.cmake_args(target) if target != "native" else []
     if target != "native":
         return targets.cmake_args(target)  # the cross compiler and the target's IPOPT in its sysroot
     include = Path(os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin"))
@@ -125,7 +130,7 @@ def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSetti
     exported = codegen.export_functions(ocp, out, settings.name)
     if network is not None:
         network.save(out / codegen.NETWORK_FILE)
-    files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name), out)
+    files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name, settings.solver), out)
     names = codegen.output_files(settings.name)
     files += [names["functions"], names["functions_header"]]
     return codegen.manifest(ocp, settings, network, digest, out, files)
@@ -147,7 +152,7 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             old = {}
         if old.get("input_hash") == digest:
             return {"output": str(out_dir), "skipped": True, "input_hash": digest, "seconds": time.perf_counter() - t0}
-    cmake_extra = _check_tools(settings.target)
+    cmake_extra = _check_tools(settings.target, settings.solver)
     if out_dir.exists() and not out_dir.is_dir():
         raise NhError(f"-o {out_dir}: exists and is not a directory")
     try:

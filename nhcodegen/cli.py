@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/nhmpc", help="output directory")
     p.add_argument("--name", default="nhmpc", help="the controller's name, a lowercase C identifier: prefix of its functions "
                    "(NAME_solve), macros (NAME_NX), files (NAME.h, libNAME.a, NAME.pc) and CMake target")
+    p.add_argument("--solver", default="ipopt", choices=("ipopt", "rti", "sqp"),
+                   help="ipopt (the reference); rti: pure C99, one SQP step per solve after a converged first one; "
+                   "sqp: pure C99, SQP to convergence (QP: the runtime's Riccati interior point)")
     from .targets import TARGETS
 
     p.add_argument("--target", default="native", choices=tuple(TARGETS),
@@ -365,7 +368,8 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     problem = load_problem(args.problem)
     ctrl, horizon, tail = resolve_controller(args, problem)
-    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target, name=args.name)
+    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target, name=args.name,
+                             solver=args.solver)
     result = build(settings, args.output, force=args.force)
     if args.json:
         print(json.dumps(result))
@@ -374,7 +378,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     else:
         sizes = ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in result["artifacts"].items())
         print(f"built {ctrl} controller (horizon {horizon}, tail {tail}) in {args.output} in {result['seconds']:.1f} s: {sizes}")
-        if result["kkt_solver"] != "nhcodegen":
+        if result["kkt_solver"] != "nhcodegen" and args.solver == "ipopt":
             print(f"note: KKT systems solved by MUMPS, not nhcodegen's solver: {result['kkt_solver_reason']}")
     return 0
 

@@ -60,9 +60,11 @@ def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
     return True, ""
 
 
-def runtime_defaults(ocp: OCP) -> dict[str, float]:
+def runtime_defaults(ocp: OCP, solver: str = options.SOLVER_IPOPT) -> dict[str, float]:
     """The options the controller starts with (options.py), plus MUMPS where nhcodegen's KKT solver
     does not fit (kkt_solver_choice)."""
+    if solver != options.SOLVER_IPOPT:
+        return options.defaults(ocp.has_tail_rows, solver)
     own, _ = kkt_solver_choice(ocp)
     return {**options.defaults(ocp.has_tail_rows), **({} if own else {"linear_solver_mumps": 1})}
 DEFAULT_NAME = "nhmpc"  # the controller's name: prefix of its C symbols, macros, files and CMake targets
@@ -94,6 +96,15 @@ def output_files(name: str) -> dict[str, str]:
             "library": f"lib{name}.a", "runtime_library": RUNTIME_LIBRARY, "main": f"main_{name}", "pkg_config": f"{name}.pc"}
 NETWORK_FILE = "network.npz"  # the build's own copy of its network: the build directory is self-contained
 RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_kkt.h", "nhmpc_kkt.c", "nhmpc_ipopt.h", "nhmpc_ipopt.cpp")
+# the SQP / RTI controllers (--solver rti|sqp): their own solve loop and CMake, a runtime without IPOPT
+SQP_TEMPLATE_MAP = {("nhmpc_sqp.c.j2" if t == "nhmpc.c.j2" else "CMakeLists_sqp.txt.j2" if t == "CMakeLists.txt.j2" else t): o
+                    for t, o in TEMPLATE_MAP.items()}
+SQP_RUNTIME_FILES = ("nhmpc_runtime.h", "nhmpc_runtime.c", "nhmpc_qp_riccati.h", "nhmpc_qp_riccati.c")
+
+
+def solver_files(solver: str) -> tuple[dict[str, str], tuple[str, ...]]:
+    """(template map, runtime files) of a controller generated with ``solver``."""
+    return (TEMPLATE_MAP, RUNTIME_FILES) if solver == options.SOLVER_IPOPT else (SQP_TEMPLATE_MAP, SQP_RUNTIME_FILES)
 CXX_FLAGS = ("-O2", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 
@@ -269,7 +280,17 @@ def network_context(ocp: OCP) -> dict[str, Any]:
         "x_M": ocp.x_index[ocp.M][0]}}
 
 
-def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: str = DEFAULT_NAME) -> dict[str, Any]:
+def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: str = DEFAULT_NAME,
+                   solver: str = options.SOLVER_IPOPT) -> dict[str, Any]:
+    context = _render_context(ocp, exported, input_hash, name, solver)
+    if solver != options.SOLVER_IPOPT:
+        from .sqp import sqp_context
+
+        context.update(sqp_context(ocp, exported, solver))
+    return context
+
+
+def _render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: str, solver: str) -> dict[str, Any]:
     p = ocp.problem
     kkt_order = ocp.kkt_elimination_order()
     n_states = ocp.M + 1 + (ocp.spec.tail if ocp.tail_function is not None else 0)
@@ -290,9 +311,10 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: st
         "ipopt_options": ipopt_option_rows(ocp.ipopt_options), "c_flags": C_FLAGS,
         "x0_bound_tol": c_double(X0_BOUND_TOL), "x0_solver_margin": c_double(X0_SOLVER_MARGIN), "cxx_flags": CXX_FLAGS,
         "kkt_order": c_int_array(kkt_order), "kkt_dim": len(kkt_order),
-        "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp).items()],
+        "runtime_defaults": [(name, c_double(value)) for name, value in runtime_defaults(ocp, solver).items()],
         "options": [{"name": o.name, "check": o.c_check("value"), "apply": o.apply, "range": o.range_text(),
-                     "doc": o.doc} for o in options.for_controller(ocp.has_tail_rows)],
+                     "doc": o.doc} for o in options.for_controller(ocp.has_tail_rows, solver)],
+        "solver": solver,
         **network_context(ocp),
         "relaxed": relaxed_context(ocp, exported.get("relaxed")),
     }
@@ -313,7 +335,8 @@ def relaxed_context(ocp: OCP, sparsity: dict[str, Any] | None) -> dict[str, Any]
 def render(context: dict[str, Any], out_dir: Path) -> list[str]:
     env = _environment()
     written = []
-    for template, pattern in TEMPLATE_MAP.items():
+    template_map, runtime_files = solver_files(context.get("solver", options.SOLVER_IPOPT))
+    for template, pattern in template_map.items():
         output = pattern.format(context["prefix"])
         text = env.get_template(template).render(**context)
         for marker in ("{{", "{%", "}}", "%}"):
@@ -321,7 +344,7 @@ def render(context: dict[str, Any], out_dir: Path) -> list[str]:
                 raise RuntimeError(f"template {template}: '{marker}' survived rendering")
         (out_dir / output).write_text(text)
         written.append(output)
-    for name in RUNTIME_FILES:
+    for name in runtime_files:
         shutil.copyfile(runtime_dir() / name, out_dir / name)
         written.append(name)
     return written
@@ -346,6 +369,7 @@ class BuildSettings:
     target: str = "native"
     gamma: float = 0.0  # tightening of the tail (phi_gamma, the data-generation OCP)
     name: str = DEFAULT_NAME  # prefix of every generated symbol, macro, file and CMake target
+    solver: str = options.SOLVER_IPOPT  # ipopt, or the pure-C rti / sqp (nhcodegen/sqp.py)
 
     def as_dict(self) -> dict[str, Any]:
         from .problem import problem_label
@@ -357,15 +381,19 @@ class BuildSettings:
 
 
 def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
+    solver = settings.solver
+    template_map, runtime_files = solver_files(solver)
     blob = {
         "generator": __version__, "casadi": ca.__version__, "problem": ocp.problem.digest(),
         "name": settings.name, "spec": dataclasses.asdict(ocp.spec), "network": None if network is None else network.digest(),
-        "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp), "target": settings.target,
-        "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)],
+        "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp, solver), "target": settings.target,
+        "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows, solver)],
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS,
-        "templates": _tree_digest([templates_dir() / t for t in TEMPLATE_MAP]),
-        "runtime": _tree_digest([runtime_dir() / f for f in RUNTIME_FILES]),
+        "templates": _tree_digest([templates_dir() / t for t in template_map]),
+        "runtime": _tree_digest([runtime_dir() / f for f in runtime_files]),
     }
+    if solver != options.SOLVER_IPOPT:
+        blob["solver"] = solver
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -378,9 +406,10 @@ def manifest(ocp: OCP, settings: BuildSettings, network: MLP | None, digest: str
         "input_hash": digest, "name": settings.name, "settings": settings.as_dict(),
         "problem": p.settings(), "problem_digest": p.digest(), "problem_description": p.describe(),
         "ocp": {"controller": ocp.spec.controller, "horizon": ocp.M, "tail": ocp.spec.tail, "n_w": ocp.n_w, "n_g": ocp.n_g,
-                "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp),
+                "ipopt_options": ocp.ipopt_options, "runtime_defaults": runtime_defaults(ocp, settings.solver),
                 "kkt_solver": "nhcodegen" if own_kkt else "mumps", "kkt_solver_reason": kkt_reason,
-                "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows)]},
+                "solver": settings.solver,
+                "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows, settings.solver)]},
         "network": None if network is None else {"digest": network.digest(), "kind": network.kind,
                                                  "hidden": [w.shape[0] for w in network.weights[:-1]],
                                                  "file": NETWORK_FILE,

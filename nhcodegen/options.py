@@ -26,8 +26,16 @@ APPLY_KKT_SOLVER = "kkt_solver"      # the adapter: MUMPS (1) or nhcodegen's KKT
 APPLY_CPU_TIME = "cpu_time"          # the adapter: per-solve limit in process CPU time
 APPLY_WALL_TIME = "wall_time"        # the adapter: per-solve limit in wall-clock time
 APPLY_LAZY_TAIL_ROWS = "lazy_tail_rows"  # the adapter: solve without the tail-bound rows first
+APPLY_SQP_INT = "sqp_int"            # the SQP/RTI controller: an integer setting of its own (templates/nhmpc_sqp.c.j2)
+APPLY_SQP_NUM = "sqp_num"            # the SQP/RTI controller: a real setting of its own
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
-          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS)
+          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM)
+
+# the solvers a controller can be generated with (nhcodegen build --solver); IPOPT is the default
+SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP = "ipopt", "rti", "sqp"
+SOLVERS = (SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP)
+_IPOPT_ONLY = (SOLVER_IPOPT,)
+_SQP_FAMILY = (SOLVER_RTI, SOLVER_SQP)
 
 POSITIVE_MAX = 1e20  # the largest value a positive real option accepts
 
@@ -50,10 +58,13 @@ class RuntimeOption:
     integer: bool = False
     default: float | None = None
     only_with_tail_rows: bool = False  # an option of controllers with tail-bound rows (nh) only
+    solvers: tuple[str, ...] = _IPOPT_ONLY  # the solvers whose controllers have this option
 
     def __post_init__(self) -> None:
         if self.apply not in _APPLY:
             raise ValueError(f"option {self.name}: unknown apply {self.apply!r}")
+        if not set(self.solvers) <= set(SOLVERS):
+            raise ValueError(f"option {self.name}: unknown solver in {self.solvers}")
         if not self.low <= self.high:
             raise ValueError(f"option {self.name}: empty range")
         if self.default is not None and not self.accepts(self.default):
@@ -116,9 +127,10 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
     _positive("constr_viol_tol", "IPOPT's tolerance on the constraint violation"),
     _positive("mu_init", "initial barrier parameter of the solves from scratch"),
     RuntimeOption("warm_start", 0, 1, APPLY_WARM_START, "1: warm-start from the last primal-dual solution (shifted one "
-                  "stage); 0: primal only", integer=True, default=1),
+                  "stage); 0: primal only", integer=True, default=1, solvers=SOLVERS),
     RuntimeOption("print_level", 0, 12, APPLY_IPOPT_INT, "IPOPT's console output (0: silent)", integer=True),
-    _positive("max_wall_time", "limit of one solve in wall-clock time [s], checked at every IPOPT iteration", APPLY_WALL_TIME),
+    dataclasses.replace(_positive("max_wall_time", "limit of one solve in wall-clock time [s], checked at every IPOPT "
+                                  "(SQP: QP) iteration", APPLY_WALL_TIME), solvers=SOLVERS),
     _positive("warm_start_bound_push", "IPOPT's warm-start push of the primal variables from their bounds", default=WARM_PUSH),
     _positive("warm_start_mult_bound_push", "IPOPT's warm-start push of the bound multipliers", default=WARM_PUSH),
     _positive("warm_start_slack_bound_push", "IPOPT's warm-start push of the slacks", default=WARM_PUSH),
@@ -134,19 +146,32 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "that solution when its network tail satisfies the bounds (a KKT point of the bounded problem), else "
                   "solve with the rows from the same start; 0: the rows in every solve. The hard bounds hold either way",
                   integer=True, default=1, only_with_tail_rows=True),
+    # the SQP / RTI controller's own (nhcodegen/sqp.py, templates/nhmpc_sqp.c.j2)
+    RuntimeOption("sqp_max_iter", 1, 1000, APPLY_SQP_INT, "SQP iterations of a solve to convergence (the cold first "
+                  "solve of an RTI controller, every solve of an SQP one)", integer=True, default=50, solvers=_SQP_FAMILY),
+    RuntimeOption("sqp_tol", 0.0, 1.0, APPLY_SQP_NUM, "SQP converged when max |step| / max(1, |w|) is at most this",
+                  low_open=True, default=1e-9, solvers=_SQP_FAMILY),
+    RuntimeOption("qp_max_iter", 1, 1000, APPLY_SQP_INT, "interior-point iterations per QP (bounds the worst case of a "
+                  "step)", integer=True, default=50, solvers=_SQP_FAMILY),
+    RuntimeOption("qp_tol", 0.0, 1.0, APPLY_SQP_NUM, "the QP's tolerance on complementarity and residuals",
+                  low_open=True, default=1e-12, solvers=_SQP_FAMILY),
+    RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "
+                  "curvature); 0: Gauss-Newton (the objective's, network curvature dropped; always convex)",
+                  integer=True, default=0, solvers=_SQP_FAMILY),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}
 
 
-def for_controller(tail_rows: bool) -> tuple[RuntimeOption, ...]:
-    """The options of one controller, in table order: those of tail-bound rows only where it has them."""
-    return tuple(o for o in RUNTIME_OPTIONS if tail_rows or not o.only_with_tail_rows)
+def for_controller(tail_rows: bool, solver: str = SOLVER_IPOPT) -> tuple[RuntimeOption, ...]:
+    """The options of one controller, in table order: those of tail-bound rows only where it has them,
+    those of its solver only."""
+    return tuple(o for o in RUNTIME_OPTIONS if (tail_rows or not o.only_with_tail_rows) and solver in o.solvers)
 
 
-def defaults(tail_rows: bool = False) -> dict[str, float]:
+def defaults(tail_rows: bool = False, solver: str = SOLVER_IPOPT) -> dict[str, float]:
     """The options a controller starts with (in table order)."""
-    return {o.name: o.default for o in for_controller(tail_rows) if o.default is not None}
+    return {o.name: o.default for o in for_controller(tail_rows, solver) if o.default is not None}
 
 
 def ipopt_warm_start_options() -> dict[str, Any]:

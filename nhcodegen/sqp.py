@@ -1,0 +1,296 @@
+"""SQP and real-time iteration (RTI) of an OCP: the QP of each step, and the Python twin.
+
+One SQP step at the iterate (w, lam_g) of the NLP ``min f(w) s.t. lbg <= g(w) <= ubg,
+lbw <= w <= ubw`` (:class:`nhcodegen.ocp.OCP`) is the QP in the step d::
+
+    min 0.5 d' H d + grad_f' d   s.t.  lbg - g <= A d <= ubg - g,  lbw - w <= d <= ubw - w
+
+with A = dg/dw and H the Hessian of the Lagrangian (``exact``) or of the objective alone with
+the network's own curvature dropped (``gauss-newton``: 2Q, 2R and J' d2cost J, always positive
+semidefinite). The new iterate is w + d with the QP's multipliers (a full step: RTI takes one
+such step per sampling instant; SQP repeats it until the step vanishes).
+
+The generated C controller (``templates/nhmpc_sqp.c.j2``) evaluates the same functions
+(``codegen.generated_functions``: with a network the split functions, whose y, J and
+curvature the runtime's MLP kernel computes) and solves the same QP; :class:`PythonSQP` is its
+twin, built on the same CasADi functions and a CasADi ``qpsol``, so ``verify`` can compare
+every step's QP solution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .controllers import SolveInfo, safe_input
+from .ocp import OCP, project_x0, x0_outside_box
+
+SOLVERS = ("ipopt", "rti", "sqp")  # nhcodegen build --solver
+HESSIANS = ("exact", "gauss-newton")
+# SQP to convergence: stop when the step's infinity norm is below this (scaled by max(1, |w|))
+SQP_STEP_TOL = 1e-9
+SQP_MAX_ITER = 50
+LINE_SEARCH_MAX = 30
+ARMIJO = 1e-4
+MERIT_EPS = 1e-12
+
+
+@dataclasses.dataclass
+class QP:
+    """The QP of one step (dense, for the twin): H full symmetric."""
+    H: np.ndarray
+    g: np.ndarray
+    A: np.ndarray
+    lba: np.ndarray
+    uba: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+
+class StepFunctions:
+    """The NLP's value, derivatives and Lagrangian Hessian at a point, through the functions the
+    C controller calls (split functions with a network, nlpsol's own without)."""
+
+    def __init__(self, ocp: OCP):
+        self.ocp = ocp
+        self.split = ocp.split_functions()
+        if self.split is None:
+            solver = ocp.nlpsol(expand=False)
+            self.fns = {n: solver.get_function(n) for n in ("nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_f")}
+        else:
+            self.fns = self.split
+            net = ocp.network.casadi_function("tail_net", symbolic=ca.SX)
+            xm = ca.SX.sym("x", ocp.nx)
+            y = net(xm)
+            c = ca.SX.sym("c", y.shape[0])
+            self.net = ca.Function("net", [xm], [y, ca.jacobian(y, xm)])
+            self.curv = ca.Function("curv", [xm, c], [ca.hessian(ca.dot(c, y), xm)[0]])
+            self.i_xM = ocp.x_index[ocp.M]
+
+    def objective(self, w: np.ndarray, p: np.ndarray) -> float:
+        if self.split is None:
+            return float(self.fns["nlp_f"](w, p))
+        y, _ = self.net(w[self.i_xM])
+        return float(self.fns["nlp_f"](w, p, y))
+
+    def constraints(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        if self.split is None:
+            return np.asarray(self.fns["nlp_jac_g"](w, p)[0]).reshape(-1)
+        y, J = self.net(w[self.i_xM])
+        return np.asarray(self.fns["nlp_g"](w, p, y)).reshape(-1)
+
+    def qp(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray, hessian: str = "exact") -> QP:
+        ocp, fns = self.ocp, self.fns
+        lam = lam_g if hessian == "exact" else np.zeros_like(lam_g)
+        if self.split is None:
+            _, grad = fns["nlp_grad_f"](w, p)
+            g, A = fns["nlp_jac_g"](w, p)
+            H = fns["nlp_hess_l"](w, p, 1.0, lam)
+        else:
+            y, J = self.net(w[self.i_xM])
+            _, grad = fns["nlp_grad_f"](w, p, y, J)
+            g, A = fns["nlp_jac_g"](w, p, y, J)
+            if hessian == "exact":
+                c = fns["tail_adjoint"](y, 1.0, lam)
+                Hc = self.curv(w[self.i_xM], c)
+            else:
+                Hc = ca.DM.zeros(ocp.nx, ocp.nx)
+            H = fns["nlp_hess_l"](w, p, 1.0, lam, y, J, Hc)
+        H = np.asarray(ca.DM(H).full())
+        H = H + np.triu(H, 1).T  # CasADi gives the upper triangle
+        g = np.asarray(g).reshape(-1)
+        return QP(H, np.asarray(grad).reshape(-1), np.asarray(ca.DM(A).full()), ocp.lbg - g, ocp.ubg - g,
+                  ocp.lbw - w, ocp.ubw - w)
+
+
+def solve_qp(qp: QP, solver: str = "qrqp") -> dict[str, np.ndarray]:
+    """The QP by CasADi's qpsol (dense sparsity: a reference, not a fast path)."""
+    H, A = ca.DM(qp.H), ca.DM(qp.A)
+    opts: dict[str, Any] = {"error_on_fail": False}
+    if solver == "qrqp":
+        opts.update(print_iter=False, print_header=False, print_info=False)
+    elif solver == "qpoases":
+        opts.update(printLevel="none")
+    elif solver == "osqp":
+        opts.update(osqp={"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000, "polish": True})
+    s = ca.conic("qp", solver, {"h": H.sparsity(), "a": A.sparsity()}, opts)
+    r = s(h=H, g=qp.g, a=A, lba=qp.lba, uba=qp.uba, lbx=qp.lbx, ubx=qp.ubx)
+    return {"x": np.asarray(r["x"]).reshape(-1), "lam_a": np.asarray(r["lam_a"]).reshape(-1),
+            "lam_x": np.asarray(r["lam_x"]).reshape(-1), "success": bool(s.stats().get("success", False))}
+
+
+class PythonSQP:
+    """The SQP/RTI controller in Python: the C controller's twin (same warm start, same steps)."""
+
+    backend = "python"
+
+    def __init__(self, ocp: OCP, solver: str = "rti", hessian: str = "gauss-newton", qp_solver: str = "qpoases",
+                 max_iter: int = SQP_MAX_ITER):
+        self.ocp, self.problem, self.name = ocp, ocp.problem, ocp.spec.controller
+        self.mode, self.hessian, self.qp_solver, self.max_iter = solver, hessian, qp_solver, max_iter
+        self.fns = StepFunctions(ocp)
+        self.reset()
+
+    def reset(self) -> None:
+        self.w: np.ndarray | None = None
+        self.lam_g = np.zeros(self.ocp.n_g)
+        self.lam_x = np.zeros(self.ocp.n_w)
+        self.failures = 0
+        self.nu = 0.0
+        self.steps: list[dict[str, Any]] = []  # the QPs of the last solve and their solutions
+
+    def iterate(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray) -> tuple[QP, dict[str, np.ndarray]]:
+        qp = self.fns.qp(w, p, lam_g, self.hessian)
+        return qp, solve_qp(qp, self.qp_solver)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
+        x = np.asarray(x, dtype=float).reshape(-1)
+        ocp = self.ocp
+        if x.shape != (self.problem.nx,) or not np.isfinite(x).all() or x0_outside_box(self.problem, x):
+            return self._fail(SolveInfo(False, "Invalid_X0", 0, 0.0))
+        x = project_x0(self.problem, x)
+        t0 = time.perf_counter()
+        cold = self.w is None
+        if cold:
+            w, lam_g, lam_x = ocp.initial_guess(x), np.zeros(ocp.n_g), np.zeros(ocp.n_w)
+        else:
+            w = ocp.shift(self.w)
+            lam_g, lam_x = ocp.shift_duals(self.lam_g, self.lam_x)
+        w[ocp.x_index[0]] = x
+        iters = 1 if (self.mode == "rti" and not cold) else self.max_iter
+        self.steps = []
+        ok = False
+        for it in range(iters):
+            qp, sol = self.iterate(w, x, lam_g)
+            self.steps.append({"qp": qp, "sol": sol})
+            if not sol["success"] or not np.isfinite(sol["x"]).all():
+                ok = False
+                break
+            d = sol["x"]
+            t = 1.0 if self.mode == "rti" and not cold else self.line_search(w, x, d, qp, sol)
+            w = w + t * d
+            lam_g, lam_x = lam_g + t * (sol["lam_a"] - lam_g), lam_x + t * (sol["lam_x"] - lam_x)
+            ok = True
+            if iters > 1 and np.max(np.abs(d) / np.maximum(1.0, np.abs(w))) <= SQP_STEP_TOL:
+                break
+        elapsed = time.perf_counter() - t0
+        if not ok:
+            return self._fail(SolveInfo(False, "QP_Failed", len(self.steps), elapsed))
+        self.w, self.lam_g, self.lam_x, self.failures = w, lam_g, lam_x, 0
+        info = SolveInfo(True, "Solve_Succeeded", len(self.steps), elapsed, self.fns.objective(w, x))
+        return np.clip(ocp.inputs(w)[0], self.problem.u_lb, self.problem.u_ub), info
+
+    def violation(self, w: np.ndarray, p: np.ndarray) -> float:
+        g = self.fns.constraints(w, p)
+        return float(np.sum(np.maximum(0, self.ocp.lbg - g) + np.maximum(0, g - self.ocp.ubg)))
+
+    def line_search(self, w, p, d, qp: QP, sol) -> float:
+        """Backtracking on the l1 merit f + nu |viol(g)|_1 (Armijo); nu grows with the multipliers."""
+        self.nu = max(getattr(self, "nu", 0.0), 1.1 * float(np.max(np.abs(sol["lam_a"]), initial=0.0)))
+        v0 = self.violation(w, p)
+        phi0 = self.fns.objective(w, p) + self.nu * v0
+        slope = min(float(qp.g @ d) - self.nu * v0, 0.0)
+        t = 1.0
+        if -slope <= MERIT_EPS * (1.0 + abs(phi0)):  # the merit cannot judge the step: take it
+            return t
+        for _ in range(LINE_SEARCH_MAX):
+            wt = w + t * d
+            if self.fns.objective(wt, p) + self.nu * self.violation(wt, p) <= phi0 + ARMIJO * t * slope:
+                return t
+            t *= 0.5
+        return t
+
+    def _fail(self, info: SolveInfo) -> tuple[np.ndarray, SolveInfo]:
+        plan = None if self.w is None else self.ocp.inputs(self.w)
+        u = safe_input(self.problem, plan, self.failures)
+        if self.w is not None:
+            self.failures += 1
+        return u, info
+
+    def predicted_states(self) -> np.ndarray | None:
+        return None if self.w is None else self.ocp.states(self.w)
+
+
+def stage_blocks(ocp: OCP, qp: QP) -> dict[str, np.ndarray]:
+    """The QP in the stage-wise form of the C solver (c_runtime/nhmpc_qp_riccati.h): Hessian
+    blocks per stage, [A_k B_k], b_k, the fixed x_0, the tail rows C on x_M and the bounds."""
+    nx, nu, M = ocp.nx, ocp.nu, ocp.M
+    ns, nrow = nx + nu, nx * (M + 1)
+    H = np.zeros((M + 1, ns, ns))
+    for k in range(M + 1):
+        idx = np.arange(k * ns, min((k + 1) * ns, ocp.n_w))
+        H[k, :len(idx), :len(idx)] = qp.H[np.ix_(idx, idx)]
+    AB = np.zeros((M, nx, ns))
+    for k in range(M):
+        rows = np.arange((k + 1) * nx, (k + 2) * nx)
+        AB[k] = qp.A[np.ix_(rows, np.arange(k * ns, (k + 1) * ns))]
+    b = np.array([-qp.lba[(k + 1) * nx:(k + 2) * nx] for k in range(M)])  # A x + B u - x+ = -g
+    i_xM = ocp.x_index[M]
+    return {"H": H, "g": qp.g, "AB": AB, "b": b, "x0": qp.lba[:nx], "C": qp.A[nrow:, i_xM[0]:i_xM[-1] + 1],
+            "lb": qp.lbx, "ub": qp.ubx, "lg": qp.lba[nrow:], "ug": qp.uba[nrow:]}
+
+
+def _stage_of(ocp: OCP, j: int) -> tuple[int, int]:
+    ns = ocp.nx + ocp.nu
+    k = min(j // ns, ocp.M)
+    return k, j - k * ns
+
+
+def qp_maps(ocp: OCP, exported: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Where each nonzero of the generated Jacobian and Hessian goes in the C QP's stage blocks
+    (-1: a known constant entry the QP form carries itself, the -I of x_{k+1} and the I of x_0).
+    Raises if the NLP is not stage-structured (a nonzero outside every block)."""
+    nx, nu, M = ocp.nx, ocp.nu, ocp.M
+    ns, nrow = nx + nu, nx * (M + 1)
+    ng = ocp.n_g - nrow
+    x_M = int(ocp.x_index[M][0])
+    jac = []
+    for r, c in zip(exported["jac_row"], exported["jac_col"]):
+        if r < nx:
+            dst = -1
+        elif r < nrow:
+            k, i = r // nx - 1, r % nx
+            if k * ns <= c < (k + 1) * ns:
+                dst = k * nx * ns + i + (c - k * ns) * nx
+            elif c == (k + 1) * ns + i:
+                dst = -1
+            else:
+                raise ValueError(f"Jacobian entry ({r}, {c}) outside the stage structure")
+        elif x_M <= c < x_M + nx:  # C follows the M blocks [A_k B_k] in one array
+            dst = M * nx * ns + (r - nrow) + (c - x_M) * ng
+        else:
+            raise ValueError(f"tail row {r} depends on variable {c}, not on x_M")
+        jac.append(dst)
+    h1, h2 = [], []
+    for r, c in zip(exported["hess_row"], exported["hess_col"]):
+        (k, i), (kc, j) = _stage_of(ocp, r), _stage_of(ocp, c)
+        if k != kc:
+            raise ValueError(f"Hessian entry ({r}, {c}) couples two stages")
+        h1.append(k * ns * ns + i + j * ns)
+        h2.append(k * ns * ns + j + i * ns)
+    return {"jac": np.array(jac, dtype=int), "hess1": np.array(h1, dtype=int), "hess2": np.array(h2, dtype=int), "ng": ng}
+
+
+def qp_work_size(nx: int, nu: int, N: int, ng: int) -> int:
+    """nhmpc_ocpqp_work_size of c_runtime/nhmpc_qp_riccati.c (nhmpc_init checks the two agree)."""
+    ns, nz = nx + nu, N * (nx + nu) + nx
+    m = 2 * (nz + ng)
+    return (7 * m + (N + 1) * ns * ns + 2 * nz + (N + 1) * nx * nx + (N + 1) * nx + N * nu * nu + N * nu * nx + N * nu
+            + nx * ns + ns * ns + ns + 2 * ng)
+
+
+def sqp_context(ocp: OCP, exported: dict[str, Any], solver: str) -> dict[str, Any]:
+    """The numbers templates/nhmpc_sqp.c.j2 needs beyond the IPOPT controller's."""
+    from .codegen import c_int_array
+
+    maps = qp_maps(ocp, exported)
+    nx, nu, M, ng = ocp.nx, ocp.nu, ocp.M, maps["ng"]
+    return {"sqp": {
+        "rti": solver == "rti", "ng": ng, "ns": nx + nu,
+        "jac_dst": c_int_array(maps["jac"]), "hess_dst1": c_int_array(maps["hess1"]), "hess_dst2": c_int_array(maps["hess2"]),
+        "qp_work": qp_work_size(nx, nu, M, ng),
+    }}
