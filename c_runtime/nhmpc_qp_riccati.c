@@ -1,5 +1,28 @@
-/* Riccati interior point for the OCP QP of one SQP step (nhmpc_qp_riccati.h). */
+/* Riccati interior point for the OCP QP of one SQP step (nhmpc_qp_riccati.h).
+ *
+ * Compiled two ways: as the runtime's generic solver (sizes from the struct), and included by a
+ * generated controller with its sizes fixed at compile time (NHMPC_QP_NX, NHMPC_QP_NU, NHMPC_QP_N,
+ * NHMPC_QP_NG and NHMPC_QP_NAME, the prefix of its two functions, which become static): the
+ * compiler then unrolls and vectorises the small stage products, the dimensions being constants. */
 #include "nhmpc_qp_riccati.h"
+
+#ifdef NHMPC_QP_NAME
+#define QP_NX(qp) ((void)(qp), NHMPC_QP_NX)
+#define QP_NU(qp) ((void)(qp), NHMPC_QP_NU)
+#define QP_N(qp) ((void)(qp), NHMPC_QP_N)
+#define QP_NG(qp) ((void)(qp), NHMPC_QP_NG)
+#define QP_API static
+#define QP_JOIN2(a, b) a##b
+#define QP_JOIN(a, b) QP_JOIN2(a, b)
+#define QP_FN(name) QP_JOIN(NHMPC_QP_NAME, name)
+#else
+#define QP_NX(qp) ((qp)->nx)
+#define QP_NU(qp) ((qp)->nu)
+#define QP_N(qp) ((qp)->N)
+#define QP_NG(qp) ((qp)->ng)
+#define QP_API
+#define QP_FN(name) nhmpc##name
+#endif
 
 #include <math.h>
 #include <string.h>
@@ -9,28 +32,36 @@
 #define QP_PIVOT_MIN 1e-14
 
 typedef struct {
-    int nz, ns, m;
+    int nz, ns, m, n_act;
+    int *idx;          /* active inequality i: z index j (box) or nz + r (row r of C) */
+    double *sgn, *bnd; /* its sign s and bound b: e_i = s (D_i z - b) >= 0 */
+    double *rd;        /* the stationarity residual (zero in the states) */
+    double *Ct, *wrow, *crow; /* C row-major (each row contiguous); per-row sums of W and of Newton terms */
     double *t, *lam, *dt, *dlam, *rc, *re, *W;
     double *Ht, *q, *zp, *P, *p, *L, *K, *kff, *M1, *G, *v, *Cz, *Cdz;
 } qp_work;
 
 static int qp_m(int nx, int nu, int N, int ng) { return 2 * (N * (nx + nu) + nx + ng); }
 
-int nhmpc_ocpqp_work_size(int nx, int nu, int N, int ng)
+QP_API int QP_FN(_ocpqp_work_size)(int nx, int nu, int N, int ng)
 {
     int ns = nx + nu, nz = N * ns + nx, m = qp_m(nx, nu, N, ng);
-    return 7 * m + (N + 1) * ns * ns + 2 * nz + (N + 1) * nx * nx + (N + 1) * nx + N * nu * nu + N * nu * nx + N * nu
+    return 10 * m + nz + ng * nx + 2 * ng + (N + 1) * ns * ns + 2 * nz + (N + 1) * nx * nx + (N + 1) * nx + N * nu * nu + N * nu * nx + N * nu
            + nx * ns + ns * ns + ns + 2 * ng;
 }
 
+QP_API int QP_FN(_ocpqp_iwork_size)(int nx, int nu, int N, int ng) { return qp_m(nx, nu, N, ng); }
+
 static void qp_layout(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = qp->nx, nu = qp->nu, N = qp->N, ng = qp->ng;
+    int nx = QP_NX(qp), nu = QP_NU(qp), N = QP_N(qp), ng = QP_NG(qp);
     double *at = qp->work;
     w->ns = nx + nu;
     w->nz = N * w->ns + nx;
     w->m = qp_m(nx, nu, N, ng);
 #define QP_TAKE(field, n) (w->field = at, at += (n))
+    QP_TAKE(sgn, w->m); QP_TAKE(bnd, w->m); QP_TAKE(rd, w->nz);
+    QP_TAKE(Ct, ng * nx); QP_TAKE(wrow, ng); QP_TAKE(crow, ng);
     QP_TAKE(t, w->m); QP_TAKE(lam, w->m); QP_TAKE(dt, w->m); QP_TAKE(dlam, w->m);
     QP_TAKE(rc, w->m); QP_TAKE(re, w->m); QP_TAKE(W, w->m);
     QP_TAKE(Ht, (N + 1) * w->ns * w->ns); QP_TAKE(q, w->nz); QP_TAKE(zp, w->nz);
@@ -38,44 +69,42 @@ static void qp_layout(const nhmpc_ocpqp *qp, qp_work *w)
     QP_TAKE(K, N * nu * nx); QP_TAKE(kff, N * nu); QP_TAKE(M1, nx * w->ns); QP_TAKE(G, w->ns * w->ns);
     QP_TAKE(v, w->ns); QP_TAKE(Cz, ng); QP_TAKE(Cdz, ng);
 #undef QP_TAKE
+    w->idx = qp->iwork;
 }
 
-/* Slot i of the inequalities: lower bounds of z, upper bounds of z, lower rows, upper rows.
- * Returns the bound (and its sign s: e = s (D z - bound) >= 0), or 0 when the slot is absent. */
-static int qp_slot(const nhmpc_ocpqp *qp, const qp_work *w, int i, double *bound, double *s)
+/* The inequalities present (finite bounds; x_0 is fixed by its equality and has none):
+ * lower and upper bounds of z, then lower and upper rows. */
+static void qp_active(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nz = w->nz;
-    double v;
-    if (i < 2 * nz) {
-        int j = i < nz ? i : i - nz;
-        if (j < qp->nx) return 0; /* x_0 is fixed by its equality */
-        v = i < nz ? qp->lb[j] : qp->ub[j];
-        *s = i < nz ? 1.0 : -1.0;
-    } else {
-        int j = i - 2 * nz;
-        v = j < qp->ng ? qp->lg[j] : qp->ug[j - qp->ng];
-        *s = j < qp->ng ? 1.0 : -1.0;
+    int j, n = 0;
+    for (j = QP_NX(qp); j < w->nz; ++j) {
+        if (fabs(qp->lb[j]) < QP_INF) { w->idx[n] = j; w->sgn[n] = 1.0; w->bnd[n++] = qp->lb[j]; }
+        if (fabs(qp->ub[j]) < QP_INF) { w->idx[n] = j; w->sgn[n] = -1.0; w->bnd[n++] = qp->ub[j]; }
     }
-    *bound = v;
-    return fabs(v) < QP_INF;
+    for (j = 0; j < QP_NG(qp); ++j) {
+        if (fabs(qp->lg[j]) < QP_INF) { w->idx[n] = w->nz + j; w->sgn[n] = 1.0; w->bnd[n++] = qp->lg[j]; }
+        if (fabs(qp->ug[j]) < QP_INF) { w->idx[n] = w->nz + j; w->sgn[n] = -1.0; w->bnd[n++] = qp->ug[j]; }
+    }
+    w->n_act = n;
+    for (j = 0; j < QP_NG(qp); ++j)
+        for (n = 0; n < QP_NX(qp); ++n) w->Ct[j * QP_NX(qp) + n] = qp->C[j + n * QP_NG(qp)];
 }
 
-/* D z of slot i (unsigned): z_j for a box slot, (C x_N)_j for a row slot (Cz precomputed). */
-static double qp_dz(const nhmpc_ocpqp *qp, const qp_work *w, int i, const double *z, const double *Cz)
+/* D_i z of inequality i (unsigned): z_j, or (C x_N)_r from Cz */
+static double qp_dz(const qp_work *w, int i, const double *z, const double *Cz)
 {
-    int nz = w->nz;
-    if (i < 2 * nz) return z[i < nz ? i : i - nz];
-    i -= 2 * nz;
-    return Cz[i < qp->ng ? i : i - qp->ng];
+    int j = w->idx[i];
+    return j < w->nz ? z[j] : Cz[j - w->nz];
 }
 
-static void qp_rows(const nhmpc_ocpqp *qp, const double *z, double *Cz)
+static void qp_rows(const nhmpc_ocpqp *qp, const qp_work *w, const double *z, double *Cz)
 {
-    int j, c, nx = qp->nx, ng = qp->ng;
-    const double *xN = z + qp->N * (nx + qp->nu);
-    for (j = 0; j < ng; ++j) {
+    int j, c, nx = QP_NX(qp);
+    const double *xN = z + QP_N(qp) * (nx + QP_NU(qp));
+    for (j = 0; j < QP_NG(qp); ++j) {
+        const double *row = w->Ct + j * nx;
         double acc = 0.0;
-        for (c = 0; c < nx; ++c) acc += qp->C[j + c * ng] * xN[c];
+        for (c = 0; c < nx; ++c) acc += row[c] * xN[c];
         Cz[j] = acc;
     }
 }
@@ -83,9 +112,9 @@ static void qp_rows(const nhmpc_ocpqp *qp, const double *z, double *Cz)
 /* stage block and local index of z's entry j */
 static void qp_locate(const nhmpc_ocpqp *qp, int j, int *k, int *loc)
 {
-    int ns = qp->nx + qp->nu;
+    int ns = QP_NX(qp) + QP_NU(qp);
     *k = j / ns;
-    if (*k > qp->N) *k = qp->N;
+    if (*k > QP_N(qp)) *k = QP_N(qp);
     *loc = j - *k * ns;
 }
 
@@ -127,24 +156,31 @@ static void qp_chol_solve(const double *L, int n, double *x)
 /* Backward Riccati factorisation of H + D' W D under the dynamics. */
 static int qp_factor(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = qp->nx, nu = qp->nu, N = qp->N, ng = qp->ng, ns = w->ns;
+    int nx = QP_NX(qp), nu = QP_NU(qp), N = QP_N(qp), ng = QP_NG(qp), ns = w->ns;
     int i, j, k, a, c;
+    double *HN = w->Ht + N * ns * ns;
     memcpy(w->Ht, qp->H, sizeof(double) * (size_t)((N + 1) * ns * ns));
-    for (i = 0; i < 2 * w->nz; ++i) {
-        double bound, s;
-        if (!qp_slot(qp, w, i, &bound, &s)) continue;
-        qp_locate(qp, i < w->nz ? i : i - w->nz, &k, &j);
-        w->Ht[k * ns * ns + j + j * ns] += w->W[i];
+    memset(w->wrow, 0, sizeof(double) * (size_t)ng);
+    for (i = 0; i < w->n_act; ++i) {
+        int r = w->idx[i];
+        if (r < w->nz) {
+            qp_locate(qp, r, &k, &j);
+            w->Ht[k * ns * ns + j + j * ns] += w->W[i];
+        } else {
+            w->wrow[r - w->nz] += w->W[i]; /* a row's lower and upper bound act together */
+        }
     }
-    for (i = 2 * w->nz; i < w->m; ++i) {
-        double bound, s, wi;
-        int r = i - 2 * w->nz;
-        if (!qp_slot(qp, w, i, &bound, &s)) continue;
-        r = r < ng ? r : r - ng;
-        wi = w->W[i];
-        for (c = 0; c < nx; ++c)
-            for (a = 0; a < nx; ++a) w->Ht[N * ns * ns + a + c * ns] += wi * qp->C[r + a * ng] * qp->C[r + c * ng];
+    for (j = 0; j < ng; ++j) { /* H_N += C' diag(wrow) C, upper triangle */
+        const double *row = w->Ct + j * nx;
+        double wr = w->wrow[j];
+        if (wr == 0.0) continue;
+        for (c = 0; c < nx; ++c) {
+            double wc = wr * row[c];
+            for (a = 0; a <= c; ++a) HN[a + c * ns] += wc * row[a];
+        }
     }
+    for (c = 0; c < nx; ++c) /* the rows filled the upper triangle of block N */
+        for (a = c + 1; a < nx; ++a) HN[a + c * ns] = HN[c + a * ns];
     /* P_N */
     for (c = 0; c < nx; ++c)
         for (a = 0; a < nx; ++a) w->P[N * nx * nx + a + c * nx] = w->Ht[N * ns * ns + a + c * ns];
@@ -189,7 +225,7 @@ static int qp_factor(const nhmpc_ocpqp *qp, qp_work *w)
  * dx_0 = 0, dx_{k+1} = A_k dx_k + B_k du_k. */
 static void qp_riccati_solve(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = qp->nx, nu = qp->nu, N = qp->N, ns = w->ns;
+    int nx = QP_NX(qp), nu = QP_NU(qp), N = QP_N(qp), ns = w->ns;
     int i, k, a;
     memcpy(w->p + N * nx, w->q + N * ns, sizeof(double) * (size_t)nx);
     for (k = N - 1; k >= 0; --k) {
@@ -227,32 +263,29 @@ static void qp_riccati_solve(const nhmpc_ocpqp *qp, qp_work *w)
     }
 }
 
-/* The Newton step: the Riccati solve for the gradient q = r_d + sum_i s_i D_i' (rc_i + lam_i re_i) / t_i
- * (r_d: the stationarity residual, in q on entry), then the slack and multiplier steps. */
+/* The Newton step: the Riccati solve for the gradient q = r_d + sum_i s_i D_i' (rc_i + lam_i re_i) / t_i,
+ * then the slack and multiplier steps. */
 static void qp_newton(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int i, c, ng = qp->ng, nx = qp->nx, xN = qp->N * w->ns;
-    for (i = 0; i < w->m; ++i) {
-        double bound, s, coef;
-        if (!qp_slot(qp, w, i, &bound, &s)) continue;
-        coef = s * (w->rc[i] + w->lam[i] * w->re[i]) / w->t[i];
-        if (i < 2 * w->nz) {
-            w->q[i < w->nz ? i : i - w->nz] += coef;
-        } else {
-            int r = i - 2 * w->nz;
-            r = r < ng ? r : r - ng;
-            for (c = 0; c < nx; ++c) w->q[xN + c] += qp->C[r + c * ng] * coef;
-        }
+    int i, c, ng = QP_NG(qp), nx = QP_NX(qp), xN = QP_N(qp) * w->ns;
+    memcpy(w->q, w->rd, sizeof(double) * (size_t)w->nz);
+    memset(w->crow, 0, sizeof(double) * (size_t)ng);
+    for (i = 0; i < w->n_act; ++i) {
+        double coef = w->sgn[i] * (w->rc[i] + w->lam[i] * w->re[i]) / w->t[i];
+        int j = w->idx[i];
+        if (j < w->nz) w->q[j] += coef;
+        else w->crow[j - w->nz] += coef;
+    }
+    for (i = 0; i < ng; ++i) {
+        const double *row = w->Ct + i * nx;
+        double cr = w->crow[i];
+        if (cr == 0.0) continue;
+        for (c = 0; c < nx; ++c) w->q[xN + c] += row[c] * cr;
     }
     qp_riccati_solve(qp, w);
-    qp_rows(qp, w->zp, w->Cdz);
-    for (i = 0; i < w->m; ++i) {
-        double bound, s;
-        if (!qp_slot(qp, w, i, &bound, &s)) {
-            w->dt[i] = w->dlam[i] = 0.0;
-            continue;
-        }
-        w->dt[i] = s * qp_dz(qp, w, i, w->zp, w->Cdz) + w->re[i];
+    qp_rows(qp, w, w->zp, w->Cdz);
+    for (i = 0; i < w->n_act; ++i) {
+        w->dt[i] = w->sgn[i] * qp_dz(w, i, w->zp, w->Cdz) + w->re[i];
         w->dlam[i] = -(w->rc[i] + w->lam[i] * w->dt[i]) / w->t[i];
     }
 }
@@ -260,19 +293,18 @@ static void qp_newton(const nhmpc_ocpqp *qp, qp_work *w)
 /* The multipliers at the current iterate: lam_z and lam_g from the slack multipliers, then those
  * of the equalities from stationarity in x_N, ..., x_0 (backwards):
  * lam_k = (H z)_{x_k} + g_{x_k} + lam_z(x_k) + A_k' lam_{k+1} (+ C' lam_g at N), negated at k = 0.
- * The stationarity residual left is in the inputs, (H z + g + lam_z)_{u_k} + B_k' lam_{k+1}: into rd (zero
- * for the states) if not NULL; returns its largest magnitude. */
-static double qp_multipliers(const nhmpc_ocpqp *qp, qp_work *w, double *rd)
+ * The stationarity residual left is in the inputs, (H z + g + lam_z)_{u_k} + B_k' lam_{k+1}: into
+ * w->rd (zero for the states); returns its largest magnitude. */
+static double qp_multipliers(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = qp->nx, ng = qp->ng, N = qp->N, ns = w->ns, k, a, i;
+    int nx = QP_NX(qp), ng = QP_NG(qp), N = QP_N(qp), ns = w->ns, k, a, i;
     double res = 0.0;
-    for (i = 0; i < w->nz; ++i) qp->lam_z[i] = 0.0;
+    memset(qp->lam_z, 0, sizeof(double) * (size_t)w->nz);
     for (i = 0; i < ng; ++i) qp->lam_g[i] = 0.0;
-    for (i = 0; i < w->m; ++i) {
-        double bound, s;
-        if (!qp_slot(qp, w, i, &bound, &s)) continue;
-        if (i < 2 * w->nz) qp->lam_z[i < w->nz ? i : i - w->nz] -= s * w->lam[i];
-        else qp->lam_g[(i - 2 * w->nz) < ng ? i - 2 * w->nz : i - 2 * w->nz - ng] -= s * w->lam[i];
+    for (i = 0; i < w->n_act; ++i) {
+        int j = w->idx[i];
+        if (j < w->nz) qp->lam_z[j] -= w->sgn[i] * w->lam[i];
+        else qp->lam_g[j - w->nz] -= w->sgn[i] * w->lam[i];
     }
     for (k = N; k >= 0; --k) {
         const double *Hk = qp->H + k * ns * ns, *zk = qp->z + k * ns;
@@ -284,10 +316,10 @@ static double qp_multipliers(const nhmpc_ocpqp *qp, qp_work *w, double *rd)
             if (k < N)
                 for (i = 0; i < nx; ++i) acc += qp->AB[k * nx * ns + i + a * nx] * qp->lam_eq[(k + 1) * nx + i];
             else
-                for (i = 0; i < ng; ++i) acc += qp->C[i + a * ng] * qp->lam_g[i];
+                for (i = 0; i < ng; ++i) acc += w->Ct[i * nx + a] * qp->lam_g[i];
             if (a < nx) lk[a] = k == 0 ? -acc : acc;
             else res = fabs(acc) > res ? fabs(acc) : res;
-            if (rd != NULL) rd[k * ns + a] = a < nx ? 0.0 : acc;
+            w->rd[k * ns + a] = a < nx ? 0.0 : acc;
         }
     }
     return res;
@@ -297,84 +329,75 @@ static double qp_max_step(const qp_work *w)
 {
     int i;
     double alpha = 1.0;
-    for (i = 0; i < w->m; ++i) {
+    for (i = 0; i < w->n_act; ++i) {
         if (w->dt[i] < 0.0 && -w->t[i] / w->dt[i] < alpha) alpha = -w->t[i] / w->dt[i];
         if (w->dlam[i] < 0.0 && -w->lam[i] / w->dlam[i] < alpha) alpha = -w->lam[i] / w->dlam[i];
     }
     return alpha;
 }
 
-int nhmpc_ocpqp_solve(nhmpc_ocpqp *qp, int max_iter, double tol)
+QP_API int QP_FN(_ocpqp_solve)(nhmpc_ocpqp *qp, int max_iter, double tol)
 {
     qp_work w;
-    int i, it, n_active = 0, nx = qp->nx, ns = qp->nx + qp->nu, k, a;
+    int i, it, na, nx = QP_NX(qp), ns = QP_NX(qp) + QP_NU(qp), k, a;
     double r0 = 0.0;
     qp_layout(qp, &w);
+    qp_active(qp, &w);
+    na = w.n_act;
     /* start: the trajectory of u = 0 (it satisfies the equalities, and every Newton step keeps
      * them), slacks at least 1, multipliers 1 */
     memset(qp->z, 0, sizeof(double) * (size_t)w.nz);
     memcpy(qp->z, qp->x0, sizeof(double) * (size_t)nx);
-    for (k = 0; k < qp->N; ++k)
+    for (k = 0; k < QP_N(qp); ++k)
         for (a = 0; a < nx; ++a) {
             double acc = qp->b[k * nx + a];
             for (i = 0; i < nx; ++i) acc += qp->AB[k * nx * ns + a + i * nx] * qp->z[k * ns + i];
             qp->z[(k + 1) * ns + a] = acc;
         }
-    qp_rows(qp, qp->z, w.Cz);
-    for (i = 0; i < w.m; ++i) {
-        double bound, s;
-        w.t[i] = w.lam[i] = 0.0;
-        if (!qp_slot(qp, &w, i, &bound, &s)) continue;
-        w.t[i] = s * (qp_dz(qp, &w, i, qp->z, w.Cz) - bound);
+    qp_rows(qp, &w, qp->z, w.Cz);
+    for (i = 0; i < na; ++i) {
+        w.t[i] = w.sgn[i] * (qp_dz(&w, i, qp->z, w.Cz) - w.bnd[i]);
         if (w.t[i] < 1.0) w.t[i] = 1.0;
         w.lam[i] = 1.0;
-        n_active++;
     }
     for (i = 0; i < w.nz; ++i) r0 = fabs(qp->g[i]) > r0 ? fabs(qp->g[i]) : r0;
     r0 = r0 > 1.0 ? r0 : 1.0;
     for (it = 0; it < max_iter; ++it) {
         double mu = 0.0, mu_aff = 0.0, alpha, sigma, re_max = 0.0, res_d;
         qp->iterations = it;
-        qp_rows(qp, qp->z, w.Cz);
-        for (i = 0; i < w.m; ++i) {
-            double bound, s;
-            w.re[i] = w.W[i] = 0.0;
-            if (!qp_slot(qp, &w, i, &bound, &s)) continue;
-            w.re[i] = s * (qp_dz(qp, &w, i, qp->z, w.Cz) - bound) - w.t[i];
+        qp_rows(qp, &w, qp->z, w.Cz);
+        for (i = 0; i < na; ++i) {
+            w.re[i] = w.sgn[i] * (qp_dz(&w, i, qp->z, w.Cz) - w.bnd[i]) - w.t[i];
             re_max = fabs(w.re[i]) > re_max ? fabs(w.re[i]) : re_max;
             w.W[i] = w.lam[i] / w.t[i];
             mu += w.t[i] * w.lam[i];
         }
-        mu = n_active > 0 ? mu / n_active : 0.0;
+        mu = na > 0 ? mu / na : 0.0;
         if (!(mu == mu) || !(re_max == re_max)) return NHMPC_QP_NUMERIC;
-        res_d = qp_multipliers(qp, &w, w.q);
+        res_d = qp_multipliers(qp, &w);
         if (mu <= tol && re_max <= tol && res_d <= tol * r0) break;
         if (!qp_factor(qp, &w)) return NHMPC_QP_NOT_CONVEX;
         /* predictor */
-        for (i = 0; i < w.m; ++i) w.rc[i] = w.t[i] * w.lam[i];
+        for (i = 0; i < na; ++i) w.rc[i] = w.t[i] * w.lam[i];
         qp_newton(qp, &w);
         alpha = qp_max_step(&w);
-        for (i = 0; i < w.m; ++i) mu_aff += (w.t[i] + alpha * w.dt[i]) * (w.lam[i] + alpha * w.dlam[i]);
-        mu_aff = n_active > 0 ? mu_aff / n_active : 0.0;
+        for (i = 0; i < na; ++i) mu_aff += (w.t[i] + alpha * w.dt[i]) * (w.lam[i] + alpha * w.dlam[i]);
+        mu_aff = na > 0 ? mu_aff / na : 0.0;
         sigma = mu > 0.0 ? mu_aff / mu : 0.0;
         sigma = sigma * sigma * sigma;
-        /* corrector (q back to the residual: the predictor added its terms) */
-        qp_multipliers(qp, &w, w.q);
-        for (i = 0; i < w.m; ++i) {
-            double bound, s;
-            w.rc[i] = qp_slot(qp, &w, i, &bound, &s) ? w.t[i] * w.lam[i] + w.dt[i] * w.dlam[i] - sigma * mu : 0.0;
-        }
+        /* corrector */
+        for (i = 0; i < na; ++i) w.rc[i] = w.t[i] * w.lam[i] + w.dt[i] * w.dlam[i] - sigma * mu;
         qp_newton(qp, &w);
         alpha = QP_STEP_TAU * qp_max_step(&w);
         if (alpha > 1.0) alpha = 1.0;
         for (i = 0; i < w.nz; ++i) qp->z[i] += alpha * w.zp[i];
-        for (i = 0; i < w.m; ++i) {
+        for (i = 0; i < na; ++i) {
             w.t[i] += alpha * w.dt[i];
             w.lam[i] += alpha * w.dlam[i];
         }
         qp->iterations = it + 1;
     }
-    if (it == max_iter) qp_multipliers(qp, &w, NULL);
+    if (it == max_iter) qp_multipliers(qp, &w);
     for (i = 0; i < w.nz; ++i)
         if (!(qp->z[i] == qp->z[i]) || fabs(qp->z[i]) > 1e300) return NHMPC_QP_NUMERIC;
     return it < max_iter ? NHMPC_QP_OK : NHMPC_QP_MAX_ITER;

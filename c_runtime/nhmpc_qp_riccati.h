@@ -11,7 +11,7 @@
  * predictor-corrector on the slack form; each iteration factorises once (a backward Riccati
  * recursion with a Cholesky factor of each stage's reduced input Hessian) and solves twice.
  * Bounds with |value| >= 1e19 are absent. Pure C99, no allocation: the caller passes all
- * memory (nhmpc_ocpqp_work_size doubles of work). */
+ * memory (nhmpc_ocpqp_work_size doubles and nhmpc_ocpqp_iwork_size ints of work). */
 #ifndef NHMPC_QP_RICCATI_H
 #define NHMPC_QP_RICCATI_H
 
@@ -34,6 +34,7 @@ typedef struct {
     double *lam_z;     /* z-shaped: multiplier of the box (upper minus lower, CasADi's lam_x) */
     double *lam_g;     /* ng: multiplier of the rows C x_N (upper minus lower) */
     double *work;      /* nhmpc_ocpqp_work_size(nx, nu, N, ng) doubles */
+    int *iwork;        /* nhmpc_ocpqp_iwork_size(nx, nu, N, ng) ints */
     int iterations;    /* interior-point iterations of the last solve */
 } nhmpc_ocpqp;
 
@@ -45,6 +46,7 @@ enum {
 };
 
 int nhmpc_ocpqp_work_size(int nx, int nu, int N, int ng);
+int nhmpc_ocpqp_iwork_size(int nx, int nu, int N, int ng);
 
 /* Solve; tol bounds the complementarity (mean of t lam), the slack residuals and the decay of
  * the stationarity residual. Operation count per iteration: one factorisation,

@@ -279,7 +279,7 @@ def qp_work_size(nx: int, nu: int, N: int, ng: int) -> int:
     """nhmpc_ocpqp_work_size of c_runtime/nhmpc_qp_riccati.c (nhmpc_init checks the two agree)."""
     ns, nz = nx + nu, N * (nx + nu) + nx
     m = 2 * (nz + ng)
-    return (7 * m + (N + 1) * ns * ns + 2 * nz + (N + 1) * nx * nx + (N + 1) * nx + N * nu * nu + N * nu * nx + N * nu
+    return (10 * m + nz + ng * nx + 2 * ng + (N + 1) * ns * ns + 2 * nz + (N + 1) * nx * nx + (N + 1) * nx + N * nu * nu + N * nu * nx + N * nu
             + nx * ns + ns * ns + ns + 2 * ng)
 
 
@@ -292,5 +292,5 @@ def sqp_context(ocp: OCP, exported: dict[str, Any], solver: str) -> dict[str, An
     return {"sqp": {
         "rti": solver == "rti", "ng": ng, "ns": nx + nu,
         "jac_dst": c_int_array(maps["jac"]), "hess_dst1": c_int_array(maps["hess1"]), "hess_dst2": c_int_array(maps["hess2"]),
-        "qp_work": qp_work_size(nx, nu, M, ng),
+        "qp_work": qp_work_size(nx, nu, M, ng), "qp_iwork": 2 * (M * (nx + nu) + nx + ng),
     }}
