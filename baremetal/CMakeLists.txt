@@ -26,8 +26,10 @@ function(nhmpc_c_target target)
     target_compile_options(${target} PRIVATE ${NHMPC_C_FLAGS})
     target_include_directories(${target} PUBLIC "${NHMPC_TREE}" "${NHMPC_CONFIG_DIR}" "${CMAKE_CURRENT_LIST_DIR}")
     if(bare_metal)
-        # newlib declares clock_gettime and CLOCK_MONOTONIC only with these; board.c defines it
-        target_compile_definitions(${target} PRIVATE _POSIX_TIMERS=1 _POSIX_MONOTONIC_CLOCK=200112L)
+        # newlib on bare metal has no clock_gettime: the runtime's clock hook reads the board's
+        # virtual clock instead (board.h, forced into every file so the hook's function is declared)
+        target_compile_definitions(${target} PRIVATE "NHMPC_WALL_CLOCK=board_seconds()")
+        target_compile_options(${target} PRIVATE -include "${CMAKE_CURRENT_LIST_DIR}/board.h")
     endif()
 endfunction()
 
@@ -43,6 +45,10 @@ if(NHMPC_PAYLOAD STREQUAL "controller")
     nhmpc_c_target(nhmpc_runtime)
     add_library(${NHMPC_NAME} STATIC ${NHMPC_SOURCES})
     nhmpc_c_target(${NHMPC_NAME})
+    if(bare_metal)
+        # the handle in .bss, sized at generation: no heap, and the image's bss is the controller's RAM
+        target_compile_definitions(${NHMPC_NAME} PRIVATE NHMPC_STATIC_WORKSPACE)
+    endif()
     target_link_libraries(${NHMPC_NAME} PUBLIC nhmpc_runtime m)
     set(main_source closed_loop.c)
 elseif(NHMPC_PAYLOAD STREQUAL "functions")

@@ -18,5 +18,8 @@ uint32_t board_ticks(void);
 uint32_t board_instructions(uint32_t start, uint32_t stop);
 /* 1 on the emulated board, 0 on the host */
 int board_is_target(void);
+/* seconds of the virtual clock (instructions * 1 ns) since board_init: the controller's clock
+ * (NHMPC_WALL_CLOCK), so info.solve_time on the target is a deterministic figure too */
+double board_seconds(void);
 
 #endif

@@ -4,8 +4,8 @@
 #include "fw_config.h"
 
 #define PLANT_ARGS 16
-#define PLANT_IW 1024
-#define PLANT_W 16384
+#define PLANT_IW 256
+#define PLANT_W 2048
 static casadi_int iw[PLANT_IW];
 static double work[PLANT_W];
 
