@@ -308,7 +308,7 @@ def cross_section(native_dir: Path, cross_dir: Path) -> dict[str, Any]:
                   "image": code_size(image), "libnhmpc_a_bytes": lib.stat().st_size},
         "cpu_flags": list(CPU_FLAGS), "c_flags": man.get("c_flags"),
         "qemu_command": " ".join(qemu_command(image.name)),
-        "note": (f"instruction counts from qemu -icount shift=0 (1 virtual ns per instruction) read by the board's 25 MHz "
+        "note": (f"Instruction counts from qemu -icount shift=0 (1 virtual ns per instruction) read by the board's 25 MHz "
                  f"CMSDK timer around each solve: multiples of {INSTRUCTIONS_PER_TICK}, not cycles of a real Cortex-M7 "
                  "(no caches, no pipeline, every instruction counts 1)"),
     }
@@ -329,12 +329,15 @@ def markdown(x: dict[str, Any]) -> list[str]:
             ("firmware image", s["image"])]
     return [f"## {x['target']} (bare metal, qemu {x['machine']}; build {x['build']})", "",
             f"Firmware image under `{x['qemu_command']}`, {x['steps']} steps: J = {x['cost_qemu']:.12g} against "
-            f"{x['cost_native']:.12g} natively (relative difference {x['cost_rel_diff']:.1e}); feasible {x['feasible_qemu']}.", "",
+            f"{x['cost_native']:.12g} natively (main_NAME of the native build, which prints J to 10 decimals; relative "
+            f"difference {x['cost_rel_diff']:.1e}); feasible {x['feasible_qemu']}.", "",
             f"Instructions per solve: median {ins['median']:.0f}, max {ins['max']} (first solve {ins['first']}; after it median "
-            f"{ins['median_after_first']:.0f}, max {ins['max_after_first']}); NAME_init {ins['init']}; two runs counted "
+            f"{ins['median_after_first']:.0f}, max {ins['max_after_first']}); init {ins['init']}; two runs counted "
             f"{'identically' if ins['identical_in_two_runs'] else 'DIFFERENTLY'}.", "",
             "| cortex-m7 size | text | data | bss |", "|---|---|---|---|",
             *[f"| {label} | {v['text']} | {v['data']} | {v['bss']} |" for label, v in rows], "",
+            "The controller's RAM is libnhmpc.a's bss: its handle, static (NHMPC_STATIC_WORKSPACE), no heap; the image adds "
+            "newlib's and the plant's. Stack: at most 256 KB reserved by the linker script.", "",
             f"Flags: `{' '.join(x['cpu_flags'])} {' '.join(x['c_flags'] or [])}`. {x['note']}.", ""]
 
 
