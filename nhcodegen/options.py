@@ -59,6 +59,7 @@ class RuntimeOption:
     default: float | None = None
     only_with_tail_rows: bool = False  # an option of controllers with tail-bound rows (nh) only
     solvers: tuple[str, ...] = _IPOPT_ONLY  # the solvers whose controllers have this option
+    solver_defaults: tuple[tuple[str, float], ...] = ()  # (solver, default) where it differs from ``default``
 
     def __post_init__(self) -> None:
         if self.apply not in _APPLY:
@@ -69,6 +70,8 @@ class RuntimeOption:
             raise ValueError(f"option {self.name}: empty range")
         if self.default is not None and not self.accepts(self.default):
             raise ValueError(f"option {self.name}: default {self.default} outside its own range")
+        if any(not self.accepts(v) or sv not in self.solvers for sv, v in self.solver_defaults):
+            raise ValueError(f"option {self.name}: a solver's default outside its range or solvers")
 
     @property
     def is_switch(self) -> bool:
@@ -155,9 +158,12 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "step)", integer=True, default=50, solvers=_SQP_FAMILY),
     RuntimeOption("qp_tol", 0.0, 1.0, APPLY_SQP_NUM, "the QP's tolerance on complementarity and residuals",
                   low_open=True, default=1e-12, solvers=_SQP_FAMILY),
+    # measured (docs/performance.md): RTI keeps Gauss-Newton (one convex QP per solve, bounded); SQP to
+    # convergence takes the exact Hessian (3-4 iterations against 13-50 with Gauss-Newton on the swing-up)
     RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "
-                  "curvature); 0: Gauss-Newton (the objective's, network curvature dropped; always convex)",
-                  integer=True, default=0, solvers=_SQP_FAMILY),
+                  "curvature), a step whose QP the Riccati recursion finds non-convex taking Gauss-Newton; "
+                  "0: Gauss-Newton (the objective's Hessian, the network's curvature dropped; always convex)",
+                  integer=True, default=0, solvers=_SQP_FAMILY, solver_defaults=((SOLVER_SQP, 1.0),)),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}
@@ -171,7 +177,12 @@ def for_controller(tail_rows: bool, solver: str = SOLVER_IPOPT) -> tuple[Runtime
 
 def defaults(tail_rows: bool = False, solver: str = SOLVER_IPOPT) -> dict[str, float]:
     """The options a controller starts with (in table order)."""
-    return {o.name: o.default for o in for_controller(tail_rows, solver) if o.default is not None}
+    out = {}
+    for o in for_controller(tail_rows, solver):
+        value = dict(o.solver_defaults).get(solver, o.default)
+        if value is not None:
+            out[o.name] = value
+    return out
 
 
 def ipopt_warm_start_options() -> dict[str, Any]:

@@ -107,6 +107,15 @@ class StepFunctions:
                   ocp.lbw - w, ocp.ubw - w)
 
 
+def qp_objective(qp: QP, d: np.ndarray) -> float:
+    return float(qp.g @ d + 0.5 * d @ qp.H @ d)
+
+
+def qp_violation(qp: QP, d: np.ndarray) -> float:
+    Ad = qp.A @ d
+    return float(max(np.max(Ad - qp.uba), np.max(qp.lba - Ad), np.max(d - qp.ubx), np.max(qp.lbx - d), 0.0))
+
+
 def solve_qp(qp: QP, solver: str = "qrqp") -> dict[str, np.ndarray]:
     """The QP by CasADi's qpsol (dense sparsity: a reference, not a fast path)."""
     H, A = ca.DM(qp.H), ca.DM(qp.A)
@@ -294,3 +303,151 @@ def sqp_context(ocp: OCP, exported: dict[str, Any], solver: str) -> dict[str, An
         "jac_dst": c_int_array(maps["jac"]), "hess_dst1": c_int_array(maps["hess1"]), "hess_dst2": c_int_array(maps["hess2"]),
         "qp_work": qp_work_size(nx, nu, M, ng), "qp_iwork": 2 * (M * (nx + nu) + nx + ng),
     }}
+
+
+# ---- verify: the C controller's steps against the same QPs solved in Python -------------------
+VERIFY_TOLERANCES = {
+    # an RTI step's QP, C vs the same QP by qpsol: its objective (relative to max(1, |value|)), the
+    # C step's constraint violation, and the step itself (scaled by max(1, |w|)); the looser bound on
+    # the step because a QP can be flat along a direction: there two exact solvers agree on the
+    # objective to 1e-14 and differ in the step by 1e-7 (1 of the 249 steps of the nh swing-up)
+    "max_qp_objective_diff": 1e-8,
+    "max_qp_violation": 1e-8,
+    "max_qp_step_diff": 1e-6,
+    # a converged SQP solve vs IPOPT at the same state (same NLP), scaled by max(1, |w|): measured 3.2e-6
+    # at step 1 of the nh swing-up (the C solution's objective higher by 3.7e-9 relative: the SQP stops
+    # on its step size), below 1e-6 elsewhere
+    "max_converged_diff": 1e-5,
+    "cost_rel_diff_rti": 2e-3,       # closed-loop J against the IPOPT controller's
+    "cost_rel_diff_sqp": 1e-6,
+    "max_state_box_excess": 1e-3,    # plant states outside the state box, relative to its size
+}
+
+
+def _w_of(ocp: OCP, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+    w = np.empty(ocp.n_w)
+    for k in range(ocp.M + 1):
+        w[ocp.x_index[k]] = xs[k]
+    for k in range(ocp.M):
+        w[ocp.u_index[k]] = us[k]
+    return w
+
+
+def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str = "qpoases") -> dict[str, Any]:
+    """The C SQP / RTI controller's closed loop, checked step by step: each RTI step's QP rebuilt
+    in Python at the C controller's own linearisation point (its previous plan, shifted) and solved
+    by CasADi's qpsol; each converged solve against IPOPT from the same state; J against the IPOPT
+    controller's closed loop. Gauss-Newton steps only (the build's default): the RTI check needs no
+    multipliers, which the C API does not expose."""
+    from pathlib import Path
+
+    from .bind import CController
+    from .simulate import run_closed_loop
+    from .verify import python_twin
+
+    build_dir = Path(build_dir)
+    c = CController(build_dir)
+    t0 = time.perf_counter()
+    try:
+        solver = c.manifest["ocp"]["solver"]
+        problem, ipopt = python_twin(build_dir, c.manifest, problem)
+        ocp, fns = ipopt.ocp, None
+        steps = problem.steps if steps is None else steps
+        exact = c.manifest["ocp"]["runtime_defaults"].get("exact_hessian", 0)
+        fns = StepFunctions(ocp)
+        plant = problem.step_function()
+        x = problem.x_init.copy()
+        qp_diff, qp_obj, qp_viol, conv_diff, statuses, iters = [], [], [], [], [], []
+        w_prev = None
+        states = [x.copy()]
+        for t in range(steps):
+            u, info = c(x)
+            statuses.append(info.status)
+            iters.append(info.iterations)
+            if not info.success:
+                break
+            xs, us = c.predicted()
+            w_c = _w_of(ocp, xs[:ocp.M + 1], us)
+            xp = project_x0(problem, x)
+            if info.iterations == 1 and w_prev is not None and not exact:
+                w_lin = ocp.shift(w_prev)
+                w_lin[ocp.x_index[0]] = xp
+                qp = fns.qp(w_lin, xp, np.zeros(ocp.n_g), "gauss-newton")
+                qp.lbx[:ocp.nx], qp.ubx[:ocp.nx] = -np.inf, np.inf  # x_0 is fixed by its row (as in C)
+                sol = solve_qp(qp, qp_solver)
+                w_py = w_lin + sol["x"]
+                qp_diff.append(float(np.max(np.abs(w_c - w_py) / np.maximum(1.0, np.abs(w_py)))))
+                d_c = w_c - w_lin
+                obj_c, obj_py = qp_objective(qp, d_c), qp_objective(qp, sol["x"])
+                qp_obj.append(abs(obj_c - obj_py) / max(1.0, abs(obj_py)))
+                qp_viol.append(qp_violation(qp, d_c))
+            else:  # a solve to convergence: the NLP's solution, as IPOPT finds it from the same start
+                guess = ocp.initial_guess(xp) if w_prev is None else ocp.shift(w_prev)
+                guess[ocp.x_index[0]] = xp
+                ref, ref_info = ipopt.solve(xp, guess)
+                if ref_info.success:
+                    w_ref = np.asarray(ref["x"]).reshape(-1)
+                    conv_diff.append(float(np.max(np.abs(w_c - w_ref) / np.maximum(1.0, np.abs(w_ref)))))
+            w_prev = w_c
+            x = np.asarray(plant(x, u)).reshape(-1)
+            states.append(x.copy())
+        ipopt.reset()
+        loop_ipopt = run_closed_loop(problem, ipopt, steps=steps)
+    finally:
+        c.close()
+    states = np.array(states)
+    size = np.where(np.isfinite(problem.x_ub - problem.x_lb), problem.x_ub - problem.x_lb, 1.0)
+    excess = np.maximum(0, np.maximum(problem.x_lb - states, states - problem.x_ub)) / size
+    excess = np.where(np.isfinite(excess), excess, 0.0)
+    loop_c_cost = _closed_loop_cost(problem, build_dir, steps)
+    cost_rel = abs(loop_c_cost - loop_ipopt.cost) / max(1e-12, abs(loop_ipopt.cost))
+    tol_cost = VERIFY_TOLERANCES["cost_rel_diff_rti" if solver == "rti" else "cost_rel_diff_sqp"]
+    result = {
+        "build": str(build_dir), "solver": solver, "problem": problem.name, "controller": ocp.spec.controller,
+        "horizon": ocp.M, "tail": ocp.spec.tail, "steps": len(statuses), "steps_requested": steps,
+        "all_ok": all(s == "ok" for s in statuses), "qp_steps_compared": len(qp_diff),
+        "max_qp_step_diff": max(qp_diff, default=0.0), "qp_steps_over_1e-8": int(np.sum(np.array(qp_diff) > 1e-8)),
+        "max_qp_objective_diff": max(qp_obj, default=0.0), "max_qp_violation": max(qp_viol, default=0.0),
+        "converged_solves_compared": len(conv_diff),
+        "max_converged_diff": max(conv_diff, default=0.0), "cost_c": loop_c_cost, "cost_ipopt": loop_ipopt.cost,
+        "cost_rel_diff": cost_rel, "max_state_box_excess": float(excess.max()), "max_iterations": int(max(iters, default=0)),
+        "qp_solver": qp_solver, "tolerances": VERIFY_TOLERANCES, "seconds": time.perf_counter() - t0,
+    }
+    failed = [k for k in ("max_qp_step_diff", "max_qp_objective_diff", "max_qp_violation", "max_converged_diff",
+                          "max_state_box_excess") if not result[k] <= VERIFY_TOLERANCES[k]]
+    if not cost_rel <= tol_cost:
+        failed.append("cost_rel_diff")
+    if not result["all_ok"] or len(statuses) < steps or not loop_ipopt.feasible:
+        failed.append("feasibility")
+    if solver == "rti" and not exact and not qp_diff:
+        failed.append("no RTI step compared")
+    result["failed_checks"], result["passed"] = failed, not failed
+    return result
+
+
+def _closed_loop_cost(problem, build_dir, steps: int) -> float:
+    from .bind import CController
+    from .simulate import run_closed_loop
+
+    with CController(build_dir) as c:
+        return run_closed_loop(problem, c, steps=steps).cost
+
+
+def format_verify(r: dict[str, Any]) -> str:
+    tol = r["tolerances"]
+    cost_tol = tol["cost_rel_diff_rti" if r["solver"] == "rti" else "cost_rel_diff_sqp"]
+    rows = [
+        ("every solve ok", str(r["all_ok"]), "True"),
+        (f"RTI QPs vs qpsol ({r['qp_steps_compared']}): objective", f"{r['max_qp_objective_diff']:.3e}", f"{tol['max_qp_objective_diff']:.0e}"),
+        ("  C step's constraint violation", f"{r['max_qp_violation']:.3e}", f"{tol['max_qp_violation']:.0e}"),
+        (f"  step ({r['qp_steps_over_1e-8']} over 1e-8)", f"{r['max_qp_step_diff']:.3e}", f"{tol['max_qp_step_diff']:.0e}"),
+        (f"converged vs IPOPT ({r['converged_solves_compared']})", f"{r['max_converged_diff']:.3e}", f"{tol['max_converged_diff']:.0e}"),
+        ("closed loop J (C / IPOPT)", f"{r['cost_c']:.6f} / {r['cost_ipopt']:.6f}", ""),
+        ("closed loop J rel. diff", f"{r['cost_rel_diff']:.3e}", f"{cost_tol:.0e}"),
+        ("state box excess / box size", f"{r['max_state_box_excess']:.3e}", f"{tol['max_state_box_excess']:.0e}"),
+    ]
+    lines = [f"verify {r['build']}: {r['controller']} (horizon {r['horizon']}, tail {r['tail']}), {r['solver']} solver, "
+             f"{r['steps']} steps", f"{'check':<36}{'measured':>26}{'tolerance':>12}"]
+    lines += [f"{a:<36}{b:>26}{c:>12}" for a, b, c in rows]
+    lines.append("PASSED" if r["passed"] else f"FAILED: {', '.join(r['failed_checks'])}")
+    return "\n".join(lines)

@@ -137,6 +137,11 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
     """Lockstep and closed-loop comparison; ``problem`` (optional) must be the build's."""
     build_dir = Path(build_dir)
     c = CController(build_dir)
+    if c.manifest["ocp"].get("solver", "ipopt") != "ipopt":  # rti / sqp: their own checks (sqp.py)
+        from .sqp import verify_sqp
+
+        c.close()
+        return verify_sqp(build_dir, steps, problem)
     try:
         problem, py = python_twin(build_dir, c.manifest, problem)
         steps = problem.steps if steps is None else steps
@@ -190,6 +195,10 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
 
 
 def format_table(r: dict[str, Any]) -> str:
+    if r.get("solver", "ipopt") != "ipopt":
+        from .sqp import format_verify
+
+        return format_verify(r)
     tol = r["tolerances"]
     rows = [
         ("steps solved by both (fraction)", f"{r['solved_fraction']:.3f}", f">= {tol['min_solved_fraction']}"),
