@@ -122,8 +122,8 @@ def solve_qp(qp: QP, solver: str = "qrqp") -> dict[str, np.ndarray]:
     opts: dict[str, Any] = {"error_on_fail": False}
     if solver == "qrqp":
         opts.update(print_iter=False, print_header=False, print_info=False)
-    elif solver == "qpoases":
-        opts.update(printLevel="none")
+    elif solver == "qpoases":  # its default feasibility tolerances leave ~1e-9 violations
+        opts.update(printLevel="none", terminationTolerance=1e-13, boundTolerance=1e-13)
     elif solver == "osqp":
         opts.update(osqp={"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000, "polish": True})
     s = ca.conic("qp", solver, {"h": H.sparsity(), "a": A.sparsity()}, opts)
@@ -310,14 +310,17 @@ VERIFY_TOLERANCES = {
     # an RTI step's QP, C vs the same QP by qpsol: its objective (relative to max(1, |value|)), the
     # C step's constraint violation, and the step itself (scaled by max(1, |w|)); the looser bound on
     # the step because a QP can be flat along a direction: there two exact solvers agree on the
-    # objective to 1e-14 and differ in the step by 1e-7 (1 of the 249 steps of the nh swing-up)
+    # objective to 1e-14 and differ in the step by 7e-8 (1 of the 249 steps of the nh swing-up; the
+    # baseline N = 30: objectives within 2.4e-10, steps up to 3.3e-6 apart in 6 of 249)
     "max_qp_objective_diff": 1e-8,
     "max_qp_violation": 1e-8,
-    "max_qp_step_diff": 1e-6,
-    # a converged SQP solve vs IPOPT at the same state (same NLP), scaled by max(1, |w|): measured 3.2e-6
-    # at step 1 of the nh swing-up (the C solution's objective higher by 3.7e-9 relative: the SQP stops
-    # on its step size), below 1e-6 elsewhere
-    "max_converged_diff": 1e-5,
+    "max_qp_step_diff": 1e-5,
+    # a converged SQP solve vs IPOPT's from the same state (same NLP): the objective relative to
+    # max(1, |f|), and the NLP's constraint violation at the C solution; the solutions' distance
+    # (scaled by max(1, |w|)) is reported, not checked: along a flat direction it reached 2e-4 on the
+    # baseline N = 30 with J equal to 8.6e-9
+    "max_converged_objective_diff": 1e-8,
+    "max_converged_violation": 1e-8,
     "cost_rel_diff_rti": 2e-3,       # closed-loop J against the IPOPT controller's
     "cost_rel_diff_sqp": 1e-6,
     "max_state_box_excess": 1e-3,    # plant states outside the state box, relative to its size
@@ -357,7 +360,7 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
         fns = StepFunctions(ocp)
         plant = problem.step_function()
         x = problem.x_init.copy()
-        qp_diff, qp_obj, qp_viol, conv_diff, statuses, iters = [], [], [], [], [], []
+        qp_diff, qp_obj, qp_viol, conv_diff, conv_obj, conv_viol, statuses, iters = [], [], [], [], [], [], [], []
         w_prev = None
         states = [x.copy()]
         for t in range(steps):
@@ -388,6 +391,10 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
                 if ref_info.success:
                     w_ref = np.asarray(ref["x"]).reshape(-1)
                     conv_diff.append(float(np.max(np.abs(w_c - w_ref) / np.maximum(1.0, np.abs(w_ref)))))
+                    f_c, f_ref = fns.objective(w_c, xp), fns.objective(w_ref, xp)
+                    conv_obj.append(abs(f_c - f_ref) / max(1.0, abs(f_ref)))
+                    g_c = fns.constraints(w_c, xp)
+                    conv_viol.append(float(max(np.max(ocp.lbg - g_c), np.max(g_c - ocp.ubg), 0.0)))
             w_prev = w_c
             x = np.asarray(plant(x, u)).reshape(-1)
             states.append(x.copy())
@@ -409,12 +416,13 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
         "max_qp_step_diff": max(qp_diff, default=0.0), "qp_steps_over_1e-8": int(np.sum(np.array(qp_diff) > 1e-8)),
         "max_qp_objective_diff": max(qp_obj, default=0.0), "max_qp_violation": max(qp_viol, default=0.0),
         "converged_solves_compared": len(conv_diff),
-        "max_converged_diff": max(conv_diff, default=0.0), "cost_c": loop_c_cost, "cost_ipopt": loop_ipopt.cost,
+        "max_converged_diff": max(conv_diff, default=0.0), "max_converged_objective_diff": max(conv_obj, default=0.0),
+        "max_converged_violation": max(conv_viol, default=0.0), "cost_c": loop_c_cost, "cost_ipopt": loop_ipopt.cost,
         "cost_rel_diff": cost_rel, "max_state_box_excess": float(excess.max()), "max_iterations": int(max(iters, default=0)),
         "qp_solver": qp_solver, "tolerances": VERIFY_TOLERANCES, "seconds": time.perf_counter() - t0,
     }
-    failed = [k for k in ("max_qp_step_diff", "max_qp_objective_diff", "max_qp_violation", "max_converged_diff",
-                          "max_state_box_excess") if not result[k] <= VERIFY_TOLERANCES[k]]
+    failed = [k for k in ("max_qp_step_diff", "max_qp_objective_diff", "max_qp_violation", "max_converged_objective_diff",
+                          "max_converged_violation", "max_state_box_excess") if not result[k] <= VERIFY_TOLERANCES[k]]
     if not cost_rel <= tol_cost:
         failed.append("cost_rel_diff")
     if not result["all_ok"] or len(statuses) < steps or not loop_ipopt.feasible:
@@ -441,7 +449,10 @@ def format_verify(r: dict[str, Any]) -> str:
         (f"RTI QPs vs qpsol ({r['qp_steps_compared']}): objective", f"{r['max_qp_objective_diff']:.3e}", f"{tol['max_qp_objective_diff']:.0e}"),
         ("  C step's constraint violation", f"{r['max_qp_violation']:.3e}", f"{tol['max_qp_violation']:.0e}"),
         (f"  step ({r['qp_steps_over_1e-8']} over 1e-8)", f"{r['max_qp_step_diff']:.3e}", f"{tol['max_qp_step_diff']:.0e}"),
-        (f"converged vs IPOPT ({r['converged_solves_compared']})", f"{r['max_converged_diff']:.3e}", f"{tol['max_converged_diff']:.0e}"),
+        (f"converged vs IPOPT ({r['converged_solves_compared']}): objective", f"{r['max_converged_objective_diff']:.3e}",
+         f"{tol['max_converged_objective_diff']:.0e}"),
+        ("  C solution's constraint violation", f"{r['max_converged_violation']:.3e}", f"{tol['max_converged_violation']:.0e}"),
+        ("  solutions' distance (reported)", f"{r['max_converged_diff']:.3e}", ""),
         ("closed loop J (C / IPOPT)", f"{r['cost_c']:.6f} / {r['cost_ipopt']:.6f}", ""),
         ("closed loop J rel. diff", f"{r['cost_rel_diff']:.3e}", f"{cost_tol:.0e}"),
         ("state box excess / box size", f"{r['max_state_box_excess']:.3e}", f"{tol['max_state_box_excess']:.0e}"),
