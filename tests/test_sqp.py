@@ -5,6 +5,8 @@ no randomness, no wall-clock assertion)."""
 
 import math
 import re
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,19 +23,10 @@ def nh_rti(tmp_path_factory):
     return out
 
 
-@pytest.fixture(scope="session")
-def nh_ipopt_cost(nh_build, pendulum):
-    with CController(nh_build) as c:
-        loop = run_closed_loop(pendulum, c)
-    assert loop.feasible
-    return loop.cost
-
-
-def test_rti_closed_loop_matches_ipopt(nh_rti, nh_ipopt_cost, pendulum):
+def test_rti_closed_loop_stays_in_the_box(nh_rti, pendulum):
     with CController(nh_rti) as c:
         loop = run_closed_loop(pendulum, c)
     assert loop.feasible and set(loop.statuses) == {"ok"}
-    assert abs(loop.cost - nh_ipopt_cost) <= 2e-3 * nh_ipopt_cost, (loop.cost, nh_ipopt_cost)
     size = pendulum.x_ub - pendulum.x_lb
     assert np.all(loop.states >= pendulum.x_lb - 1e-3 * size) and np.all(loop.states <= pendulum.x_ub + 1e-3 * size)
     # RTI: one SQP step per solve after the cold first one
@@ -86,3 +79,65 @@ def test_rti_options_follow_the_table(nh_rti):
             assert c.set_option(option.name, option.default if option.default is not None else option.high) == 0
             assert c.set_option(option.name, math.nan) == 23
         assert c.set_option("mu_init", 0.1) == 23  # an IPOPT option: not this controller's
+
+
+def test_rti_verify_every_qp_against_qpsol(nh_rti):
+    from nhcodegen.sqp import verify_sqp
+
+    r = verify_sqp(nh_rti)
+    assert r["passed"], r["failed_checks"]
+    assert r["qp_steps_compared"] == 249 and r["max_qp_objective_diff"] <= 1e-8 and r["cost_rel_diff"] <= 2e-3
+
+
+@pytest.fixture(scope="session")
+def quad_rti(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sqp") / "quad_rti"
+    run_cli("build", "--solver", "rti", "--controller", "baseline", "--problem", "examples/models/planar_quadrotor.py",
+            "--name", "quad", "-o", out, check=True, cwd=str(Path(__file__).resolve().parents[1]))
+    return out
+
+
+def test_rti_on_several_inputs_and_nonzero_hover(quad_rti):
+    """Planar quadrotor: 6 states, 2 inputs, hover at u_ref = m g / 2 per rotor; --name prefixes."""
+    from nhcodegen.sqp import verify_sqp
+
+    r = verify_sqp(quad_rti, steps=40)
+    assert r["passed"], r["failed_checks"]
+    assert r["qp_steps_compared"] > 0
+    with CController(quad_rti) as c:
+        assert c.nu == 2
+        u, info = c(np.full(6, math.nan))  # no plan yet: the safe input is the hover thrust
+        problem = c.problem()
+        np.testing.assert_allclose(u, np.clip(problem.u_ref, problem.u_lb, problem.u_ub))
+    syms = subprocess.run(["nm", "-g", "--defined-only", str(quad_rti / "libquad.a")], capture_output=True, text=True,
+                          check=True).stdout.split()
+    names = [s for s in syms if re.fullmatch(r"[A-Za-z_]\w*", s) and s not in ("T", "D", "R", "B")]
+    assert names and all(n.startswith("quad_") for n in names), [n for n in names if not n.startswith("quad_")]
+
+
+def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
+    """SQP every solve (exact Hessian, Gauss-Newton where a QP is not convex): IPOPT's solutions
+    and the IPOPT controller's J (the first 30 steps: the swing-up)."""
+    from nhcodegen.sqp import verify_sqp
+
+    out = tmp_path / "nh_sqp"
+    run_cli("build", "--solver", "sqp", "-o", out, check=True)
+    r = verify_sqp(out, steps=30)
+    assert r["passed"], r["failed_checks"]
+    assert r["converged_solves_compared"] == 30 and r["cost_rel_diff"] <= 1e-6
+    assert r["max_iterations"] <= 20  # the cold first solve; warm ones take 3-7
+
+
+def test_generated_sources_are_deterministic(tmp_path):
+    from nhcodegen import build as build_mod
+    from nhcodegen.codegen import BuildSettings, input_hash
+
+    settings = BuildSettings("short", 5, 0, "pendulum", None, name="det", solver="rti")
+    ocp, net = build_mod.resolve(settings)
+    digest = input_hash(ocp, settings, net)
+    texts = []
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        man = build_mod.generate_sources(ocp, net, settings, tmp_path / d, digest)
+        texts.append({f: (tmp_path / d / f).read_bytes() for f in man["files"]})
+    assert texts[0] == texts[1] and "det.c" in texts[0]
