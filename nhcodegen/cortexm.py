@@ -336,7 +336,7 @@ def markdown(x: dict[str, Any]) -> list[str]:
             f"{'identically' if ins['identical_in_two_runs'] else 'DIFFERENTLY'}.", "",
             "| cortex-m7 size | text | data | bss |", "|---|---|---|---|",
             *[f"| {label} | {v['text']} | {v['data']} | {v['bss']} |" for label, v in rows], "",
-            "The controller's RAM is libnhmpc.a's bss: its handle, static (NHMPC_STATIC_WORKSPACE), no heap; the image adds "
+            "The controller's RAM is libnhmpc.a's bss: its handle, static (NAME_STATIC_WORKSPACE), no heap; the image adds "
             "newlib's and the plant's. Stack: at most 256 KB reserved by the linker script.", "",
             f"Flags: `{' '.join(x['cpu_flags'])} {' '.join(x['c_flags'] or [])}`. {x['note']}.", ""]
 

@@ -34,10 +34,11 @@ def probe(rti, tmp_path_factory):
     each run; the image twice. (The tool chain on generated code without a solver.)"""
     root = tmp_path_factory.mktemp("probe")
     problem = rti["problem"]
-    arm = cortexm.build_image(rti["native"], root / "arm", problem=problem, payload="functions")
-    host = cortexm.build_image(rti["native"], root / "host", problem=problem, payload="functions", host=True)
+    arm = cortexm.build_image(rti["native"], root / "arm", problem=problem, name=rti["name"], payload="functions")
+    host = cortexm.build_image(rti["native"], root / "host", problem=problem, name=rti["name"], payload="functions", host=True)
     runs = [cortexm.parse(cortexm.run(arm["image"], timeout=120)) for _ in range(2)]
-    return {"arm": arm, "host": host, "runs": runs, "native": cortexm.parse(cortexm.run_host(host["image"], timeout=60)),
+    return {"arm": arm, "host": host, "runs": runs, "name": rti["name"],
+            "native": cortexm.parse(cortexm.run_host(host["image"], timeout=60)),
             "problem": problem}
 
 
@@ -66,7 +67,8 @@ def test_functions_on_target_equal_native(probe):
     arm, native = probe["runs"][0], probe["native"]
     assert arm["summary"]["target"].startswith("cortex-m7") and native["summary"]["target"] == "host"
     evaluated = {fn for _, fn in arm["functions"]}
-    assert {"nhmpc_nlp_f", "nhmpc_nlp_g", "nhmpc_nlp_grad_f", "nhmpc_nlp_jac_g"} <= evaluated, evaluated
+    name = probe["name"]
+    assert {f"{name}_nlp_f", f"{name}_nlp_g", f"{name}_nlp_grad_f", f"{name}_nlp_jac_g"} <= evaluated, evaluated
     assert len(arm["functions"]) == cortexm.PROBE_STEPS * len(evaluated)
     rel = cortexm.functions_max_rel_diff(arm["functions"], native["functions"])
     assert rel < 1e-12, rel  # measured 7e-17: newlib's and glibc's sin/cos differ in the last bit at most
@@ -111,12 +113,12 @@ def test_build_for_bare_metal_refuses_the_ipopt_controller(tmp_path):
 
 
 # ---- the RTI controller on the target ---------------------------------------------------------
-RTI_MODELS = {
+RTI_MODELS = {  # build arguments, controller name
     # the default nh (8, 22) swing-up with the shipped network
-    "pendulum_nh": ("--controller", "nh"),
-    # 6 states, 2 thrust inputs, hover at a non-zero u_ref; no network shipped: the baseline
-    "quadrotor_baseline": ("--problem", Path(__file__).parents[1] / "examples/models/planar_quadrotor.py",
-                           "--controller", "baseline"),
+    "pendulum_nh": (("--controller", "nh"), "nhmpc"),
+    # 6 states, 2 thrust inputs, hover at a non-zero u_ref; no network shipped: the baseline; named
+    "quadrotor_baseline": (("--problem", Path(__file__).parents[1] / "examples/models/planar_quadrotor.py",
+                            "--controller", "baseline"), "quad"),
 }
 
 
@@ -125,29 +127,30 @@ def rti(request, bare_metal_tools, tmp_path_factory):
     """The RTI controller built natively and for the Cortex-M7, the image run twice under qemu,
     and the same firmware main built for the host."""
     root = tmp_path_factory.mktemp(request.param)
+    args, name = RTI_MODELS[request.param]
     dirs = {"native": root / "native", "m7": root / "m7"}
     for target, out in dirs.items():
-        run_cli("build", *RTI_MODELS[request.param], "--solver", "rti", "--target", "native" if target == "native" else "cortex-m7",
+        run_cli("build", *args, "--name", name, "--solver", "rti", "--target", "native" if target == "native" else "cortex-m7",
                 "-o", out, "--json", check=True, timeout=300)
-    runs = [cortexm.parse(cortexm.run(dirs["m7"] / "main_nhmpc", timeout=300)) for _ in range(2)]
+    runs = [cortexm.parse(cortexm.run(dirs["m7"] / f"main_{name}", timeout=300)) for _ in range(2)]
     problem = build_problem(dirs["native"], read_manifest(dirs["native"]))
-    host = cortexm.build_image(dirs["native"], root / "host-fw", problem=problem, payload="controller", host=True)
+    host = cortexm.build_image(dirs["native"], root / "host-fw", problem=problem, name=name, payload="controller", host=True)
     return {**dirs, "runs": runs, "host_fw": cortexm.parse(cortexm.run_host(host["image"], timeout=120)),
-            "main": cortexm.parse(cortexm.run_host(dirs["native"] / "main_nhmpc", timeout=120)), "problem": problem,
-            "model": request.param}
+            "main": cortexm.parse(cortexm.run_host(dirs["native"] / f"main_{name}", timeout=120)), "problem": problem,
+            "model": request.param, "name": name}
 
 
 def test_rti_image_is_pure_c_without_heap(rti):
-    m7 = rti["m7"]
-    for name in ("libnhmpc.a", "libnhmpc_runtime.a", "main_nhmpc"):
-        assert targets.elf_machine(m7 / name) == targets.EM_ARM, name
+    m7, name = rti["m7"], rti["name"]
+    for file in (f"lib{name}.a", "libnhmpc_runtime.a", f"main_{name}"):
+        assert targets.elf_machine(m7 / file) == targets.EM_ARM, file
     man = read_manifest(m7)
     assert man["target"]["name"] == "cortex-m7" and man["settings"]["solver"] == "rti"
-    undefined = subprocess.run(["arm-none-eabi-nm", "-u", str(m7 / "libnhmpc.a"), str(m7 / "libnhmpc_runtime.a")],
+    undefined = subprocess.run(["arm-none-eabi-nm", "-u", str(m7 / f"lib{name}.a"), str(m7 / "libnhmpc_runtime.a")],
                                capture_output=True, text=True, check=True).stdout.split()
     assert not {"malloc", "calloc", "realloc", "free"} & set(undefined), undefined  # the handle is static
     assert not any("ipopt" in u.lower() or u.startswith("_Z") for u in undefined), undefined  # no IPOPT, no C++
-    lib = targets.code_size(m7 / "libnhmpc.a")
+    lib = targets.code_size(m7 / f"lib{name}.a")
     assert lib["bss"] > 1000, lib  # the static handle: the controller's whole RAM
 
 
