@@ -44,7 +44,16 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
             f"#   cc -std=c99 app.c $(pkg-config --cflags --libs DIR/{files['pkg_config']}) -o app",
             "prefix=${pcfiledir}"]
     requires = []
-    if settings.target == "native":
+    if settings.target in targets.BARE_METAL:  # pure C for the core: its flags, no sysroot
+        from .cortexm import CPU_FLAGS
+
+        head[1] = head[1].replace("#   cc ", f"#   {targets.get(settings.target).tool('gcc')} ")
+        cflags = "-I${prefix} " + " ".join(CPU_FLAGS)
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lm"
+    elif settings.solver != "ipopt":  # pure C: the controller, its runtime (QP solver, MLP kernel) and libm
+        cflags = "-I${prefix}"
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lm"
+    elif settings.target == "native":
         # IPOPT's include directory from its own ipopt.pc (Requires.private: its Cflags, not its
         # private link dependencies); -lipopt alone links it. NHMPC_IPOPT_INCLUDE_DIR overrides.
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR")
@@ -78,10 +87,15 @@ def resolve(settings: codegen.BuildSettings) -> tuple[OCP, MLP | None]:
     return OCP(problem, spec, network), network
 
 
-def _check_tools(target: str = "native") -> list[str]:
+def _check_tools(target: str = "native", solver: str = "ipopt") -> list[str]:
     """Check the tools a build for ``target`` needs; returns its extra CMake arguments."""
     if shutil.which("cmake") is None:
         raise NhError("cmake not found: install it (apt-get install cmake) or run scripts/setup.sh")
+    if target in targets.BARE_METAL:
+        targets.check(target)  # the firmware project (cortexm.py) compiles it: no CMake arguments here
+        return []
+    if solver != "ipopt":  # pure C99: no IPOPT headers needed
+        return targets.cmake_args(target) if target != "native" else []
     if target != "native":
         return targets.cmake_args(target)  # the cross compiler and the target's IPOPT in its sysroot
     include = Path(os.environ.get("NHMPC_IPOPT_INCLUDE_DIR", "/usr/include/coin"))
@@ -125,7 +139,7 @@ def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSetti
     exported = codegen.export_functions(ocp, out, settings.name)
     if network is not None:
         network.save(out / codegen.NETWORK_FILE)
-    files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name), out)
+    files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name, settings.solver), out)
     names = codegen.output_files(settings.name)
     files += [names["functions"], names["functions_header"]]
     return codegen.manifest(ocp, settings, network, digest, out, files)
@@ -138,6 +152,10 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
     check_output_path(out_dir)
     ocp, network = resolve(settings)
     digest = codegen.input_hash(ocp, settings, network)
+    if settings.target in targets.BARE_METAL:  # the firmware project is part of what is built
+        from .cortexm import firmware_digest
+
+        digest = hashlib.sha256((digest + firmware_digest()).encode()).hexdigest()
     manifest_path = out_dir / "manifest.json"
     built = artifacts(settings.name)
     if not force and manifest_path.is_file() and all((out_dir / a).is_file() for a in built):
@@ -147,7 +165,10 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
             old = {}
         if old.get("input_hash") == digest:
             return {"output": str(out_dir), "skipped": True, "input_hash": digest, "seconds": time.perf_counter() - t0}
-    cmake_extra = _check_tools(settings.target)
+    if settings.target in targets.BARE_METAL and settings.solver == "ipopt":
+        raise NhError(f"--target {settings.target}: the IPOPT controller cannot run bare-metal (C++ with MUMPS, allocating in "
+                      "every solve); build the pure-C controller with --solver rti (or sqp)")
+    cmake_extra = _check_tools(settings.target, settings.solver)
     if out_dir.exists() and not out_dir.is_dir():
         raise NhError(f"-o {out_dir}: exists and is not a directory")
     try:
@@ -161,7 +182,14 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
         log = tmp / "build.log"
         build_dir = Path(tempfile.mkdtemp(prefix="nhmpc-cmake-"))
         try:
-            cmake_build(tmp, build_dir, log, extra=cmake_extra)
+            if settings.target in targets.BARE_METAL:  # a firmware image of the tree (baremetal/, cortexm.py)
+                from . import cortexm
+
+                cortexm.build_image(tmp, build_dir, problem=ocp.problem, name=settings.name, payload="controller")
+                shutil.move(build_dir / "fw_config.h", tmp / "fw_config.h")
+                shutil.move(build_dir / "firmware.log", log)
+            else:
+                cmake_build(tmp, build_dir, log, extra=cmake_extra)
             for artifact in built:
                 shutil.copy2(build_dir / artifact, tmp / artifact)
         finally:

@@ -98,10 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/nhmpc", help="output directory")
     p.add_argument("--name", default="nhmpc", help="the controller's name, a lowercase C identifier: prefix of its functions "
                    "(NAME_solve), macros (NAME_NX), files (NAME.h, libNAME.a, NAME.pc) and CMake target")
+    p.add_argument("--solver", default="ipopt", choices=("ipopt", "rti", "sqp"),
+                   help="ipopt (the reference); rti: pure C99, one SQP step per solve after a converged first one; "
+                   "sqp: pure C99, SQP to convergence (QP: the runtime's Riccati interior point)")
     from .targets import TARGETS
 
     p.add_argument("--target", default="native", choices=tuple(TARGETS),
-                   help="machine to compile for; aarch64-linux-gnu cross-compiles for 64-bit ARM Linux (scripts/setup-aarch64.sh installs its tools)")
+                   help="machine to compile for; aarch64-linux-gnu cross-compiles for 64-bit ARM Linux (scripts/setup-aarch64.sh installs its tools), "
+                   "cortex-m7 makes a bare-metal firmware image of a pure-C controller (--solver rti|sqp; scripts/setup-cortex-m7.sh)")
     p.add_argument("--force", action="store_true", help="rebuild even if the input hash is unchanged")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -114,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="timing, size and memory report of a built controller (Markdown, JSON, PNG)", formatter_class=fmt)
     p.add_argument("build", help="directory made by nhcodegen build")
     p.add_argument("-o", "--output", default=None, help="report directory (default: BUILD/report)")
-    p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu) of the same controller to run under qemu")
+    p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu or cortex-m7) of the same controller to run under qemu")
     _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -380,7 +384,8 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     problem = load_problem(args.problem)
     ctrl, horizon, tail = resolve_controller(args, problem)
-    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target, name=args.name)
+    settings = BuildSettings(ctrl, horizon, tail, problem, args.model, target=args.target, name=args.name,
+                             solver=args.solver)
     result = build(settings, args.output, force=args.force)
     if args.json:
         print(json.dumps(result))
@@ -389,7 +394,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     else:
         sizes = ", ".join(f"{k} {v / 1024:.0f} KiB" for k, v in result["artifacts"].items())
         print(f"built {ctrl} controller (horizon {horizon}, tail {tail}) in {args.output} in {result['seconds']:.1f} s: {sizes}")
-        if result["kkt_solver"] != "nhcodegen":
+        if result["kkt_solver"] != "nhcodegen" and args.solver == "ipopt":
             print(f"note: KKT systems solved by MUMPS, not nhcodegen's solver: {result['kkt_solver_reason']}")
     return 0
 
