@@ -50,6 +50,7 @@ const char *nhmpc_status_name(int status)
     case NHMPC_INVALID_OPTION: return "invalid_option";
     case NHMPC_NO_SOLUTION: return "no_solution";
     case NHMPC_OUT_OF_MEMORY: return "out_of_memory";
+    case NHMPC_INVALID_PARAMETER: return "invalid_parameter";
     default: return "unknown";
     }
 }

@@ -20,7 +20,8 @@ typedef enum {
     NHMPC_NULL_ARGUMENT = 22,      /* a required pointer was NULL */
     NHMPC_INVALID_OPTION = 23,     /* unknown option name or value out of range */
     NHMPC_NO_SOLUTION = 24,        /* trajectory asked for before any successful solve */
-    NHMPC_OUT_OF_MEMORY = 25       /* nhmpc_init could not allocate */
+    NHMPC_OUT_OF_MEMORY = 25,      /* nhmpc_init could not allocate */
+    NHMPC_INVALID_PARAMETER = 26   /* a run-time parameter is NaN, Inf or outside its box: not set */
 } nhmpc_status;
 
 /* Map an IPOPT ApplicationReturnStatus (3.11 to 3.14) onto nhmpc_status. */

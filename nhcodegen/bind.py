@@ -232,6 +232,9 @@ class CController:
         if status != 0:
             raise NhError(f"{self.api.ctype('init')} failed with status {status} ({self.status_name(status)})")
         self._handle = handle[0]
+        # run-time parameters: NAME_NP exists only in builds of a problem with parameters
+        self.n_p = self.api.const("NP") if hasattr(self.lib, f"{self.api.name.upper()}_NP") else 0
+        self._p = self.ffi.new("double[]", max(1, self.n_p))
         self._x = self.ffi.new("double[]", self.nx)
         self._u = self.ffi.new("double[]", self.nu)
         self._info = self.ffi.new(self.api.ctype("info *"))
@@ -265,6 +268,31 @@ class CController:
 
     def reset(self) -> None:
         self.api.fn("reset")(self.handle)
+
+    def set_parameters(self, p) -> None:
+        """NAME_set_parameters; a refused vector (NaN, Inf, outside the box) raises, naming the
+        first bad value, and the controller keeps its parameters (as the C call does)."""
+        if not self.n_p:
+            raise NhError(f"--build {self.build_dir}: the controller has no run-time parameters; drop the parameter schedule")
+        status = self.set_parameters_status(p)
+        if status != 0:
+            self.problem().check_parameters(p)  # names the bad value
+            raise NhError(f"{self.api.ctype('set_parameters')} refused {list(p)}: {self.status_name(status)}")
+
+    def set_parameters_status(self, p) -> int:
+        """The C call itself: its status, nothing raised (for the tests of its validation)."""
+        arr = np.ascontiguousarray(np.asarray(p, dtype=float).reshape(-1))
+        if arr.size != self.n_p:
+            raise NhError(f"parameters: {arr.size} values, the controller has {self.n_p}")
+        self.ffi.memmove(self._p, arr.tobytes(), arr.nbytes)
+        return int(self.api.fn("set_parameters")(self.handle, self._p))
+
+    def parameters(self) -> np.ndarray:
+        """The parameters in force (NAME_get_parameters)."""
+        out = self.ffi.new("double[]", max(1, self.n_p))
+        if self.n_p:
+            self.api.fn("get_parameters")(self.handle, out)
+        return np.frombuffer(self.ffi.buffer(out), dtype=float)[: self.n_p].copy()
 
     def set_option(self, name: str, value: float) -> int:
         return self.api.fn("set_option")(self.handle, name.encode(), float(value))

@@ -48,6 +48,12 @@ def _problem_of(args: argparse.Namespace, made_for, artefact: str):
     return made_for
 
 
+def _add_param(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--param", default=None, metavar="NAME=VALUE[@TIME],...",
+                   help=f"run-time parameters of {what}: NAME is VALUE from TIME [s] on (no @TIME: from the start), "
+                        "its nominal value before; comma-separated, e.g. p_ref=0.5@3 (problems with parameters only)")
+
+
 def _add_controller(p: argparse.ArgumentParser, *, default: str, choices) -> None:
     p.add_argument("--controller", default=default, choices=choices, help="controller variant")
     p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's N for baseline, M otherwise)")
@@ -74,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="write a PNG of states, input and solve time")
     p.add_argument("--check", action="store_true", help="exit with status 3 when the closed loop is infeasible")
+    _add_param(p, "the closed loop")
 
     p = sub.add_parser("datagen", help="generate training data with the constraint-tightened OCP Phi_gamma", formatter_class=fmt)
     _add_problem(p)
@@ -109,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("build", help="directory made by nhcodegen build")
     _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
+    _add_param(p, "the compared runs (default for a problem with parameters: a step of each at half the run)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("report", help="timing, size and memory report of a built controller (Markdown, JSON, PNG)", formatter_class=fmt)
@@ -117,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cross", default=None, metavar="DIR", help="a cross build (--target aarch64-linux-gnu) of the same controller to run under qemu")
     _add_problem(p, made_for="the build")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: the problem's)")
+    _add_param(p, "the timed closed loops")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("bench", help="performance figures: interleaved closed loops, datagen, training, build", formatter_class=fmt)
@@ -144,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds and the per-start records")
     p.add_argument("--records", default=None, help="per-start records, one JSON line per start and controller (default: OUTPUT/records.jsonl)")
     p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit [s] (as firmware would set it)")
+    _add_param(p, "every run (default for a problem with parameters: constant values drawn from their box with each start)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
     p = sub.add_parser("train", help="train tail networks (PyTorch, CPU) and keep the best seeds by closed loop", formatter_class=fmt)
@@ -295,8 +305,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         check_new_file(Path(args.plot), "--plot")
         if Path(args.plot).suffix.lower() not in FORMATS:
             raise NhError(f"--plot {args.plot}: choose a file name ending in {', '.join(FORMATS)}")
-    result = run_closed_loop(problem, controller, steps=steps, progress=_progress(args))
+    from .parameters import parse_schedule
+
+    schedule = parse_schedule(args.param, problem)
+    result = run_closed_loop(problem, controller, steps=steps, progress=_progress(args), schedule=schedule)
     summary = result.summary(horizon=horizon, tail=tail, problem=problem.name)
+    if problem.n_p:
+        summary["parameter_schedule"] = schedule.describe()
     if summary["steps_taken"] == 0:
         summary["cost"] = None  # no step, no cost: 0.0 would read as a perfect run
     if args.plot:
@@ -322,6 +337,10 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  bound viol.    input {s['max_input_violation']:.3g}  state {s['max_state_violation']:.3g}",
         f"  final state    [{', '.join(f'{v:.4f}' for v in s['final_state'])}]",
     ]
+    if "final_parameters" in s:
+        steps = ", ".join(f"{e['name']}={e['value']:g}@{e['time']:g}" for e in s.get("parameter_schedule", [])) or "nominal"
+        lines.append(f"  parameters     {steps}; at the end "
+                     + ", ".join(f"{k} = {v:g}" for k, v in s["final_parameters"].items()))
     return "\n".join(lines)
 
 
@@ -385,7 +404,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from .verify import format_table, verify
 
     given = None if args.problem is None else load_problem(args.problem)
-    result = verify(args.build, args.steps, progress=_progress(args), problem=given)
+    result = verify(args.build, args.steps, progress=_progress(args), problem=given, param=args.param)
     print(json.dumps(result) if args.json else format_table(result))
     return 0 if result["passed"] else 3
 
@@ -397,7 +416,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     given = None if args.problem is None else load_problem(args.problem)
     r = report(args.build, args.output, args.steps, progress=_progress(args), cross=args.cross,
-               problem=given)
+               problem=given, param=args.param)
     if args.json:
         print(json.dumps(r))
     else:
@@ -449,12 +468,15 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     if args.max_wall_time is not None and not args.max_wall_time > 0:
         raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
     problem = load_problem(args.problem)
+    from .parameters import parse_schedule
+
+    schedule = parse_schedule(args.param, problem)  # refused before anything is built
     backends = ["c", "python"] if args.backend == "both" else [args.backend]
     out = Path(args.output)
     specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time)
     records = Path(args.records) if args.records else out / "records.jsonl"
     r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
-            workers=args.workers, progress=_progress(args), records=records)
+            workers=args.workers, progress=_progress(args), records=records, schedule=schedule)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

@@ -124,6 +124,11 @@ def c_array(values, fmt=c_double, per_line: int = 8) -> str:
     return "{\n    " + ",\n    ".join(lines) + "\n}"
 
 
+def c_initialiser(values) -> str:
+    """A short array initialiser on one line (for a macro)."""
+    return "{ " + ", ".join(c_double(v) for v in np.asarray(values).reshape(-1)) + " }"
+
+
 def c_int_array(values) -> str:
     return c_array(values, fmt=lambda v: str(int(v)), per_line=16)
 
@@ -264,7 +269,7 @@ def network_context(ocp: OCP) -> dict[str, Any]:
         "n_layers": len(net.weights), "dims": c_int_array(dims), "n_out": net.n_out, "work": work,
         "weights": [c_array(W.T) for W in net.weights],  # column-major: the kernel works by columns
         "biases": [c_array(b) for b in net.biases],
-        "in_mean": c_array(net.in_mean), "in_std": c_array(net.in_std),
+        "in_mean": c_array(net.in_mean), "in_std": c_array(net.in_std), "n_in": net.n_in,
         "out_mean": c_array(net.out_mean), "out_std": c_array(net.out_std),
         "x_M": ocp.x_index[ocp.M][0]}}
 
@@ -282,6 +287,12 @@ def render_context(ocp: OCP, exported: dict[str, Any], input_hash: str, name: st
         "lbw": c_array(ocp.lbw), "ubw": c_array(ocp.ubw), "lbg": c_array(ocp.lbg), "ubg": c_array(ocp.ubg),
         "u_lb": c_array(p.u_lb), "u_ub": c_array(p.u_ub), "x_lb": c_array(p.x_lb), "x_ub": c_array(p.x_ub),
         "x_init": c_array(p.x_init), "Q": c_array(p.Q), "R": c_array(p.R),
+        # run-time parameters (none: the templates render what they rendered before parameters existed)
+        "n_p": p.n_p, "parameter_names": p.parameters,
+        "parameter_units": p.parameter_units or ("",) * p.n_p,
+        **({k: c_initialiser(getattr(p, k)) if p.n_p else "" for k in ("p_lb", "p_ub", "p_nominal")}),
+        "p_box": [(n, c_double(lo), c_double(hi), c_double(v)) for n, lo, hi, v in
+                  zip(p.parameters, p.p_lb, p.p_ub, p.p_nominal)] if p.n_p else [],
         "x_ref": c_array(p.x_ref), "u_ref": c_array(p.u_ref),
         "nnz_jac": exported["nnz_jac"], "jac_row": c_int_array(exported["jac_row"]), "jac_col": c_int_array(exported["jac_col"]),
         "nnz_hess": exported["nnz_hess"], "hess_row": c_int_array(exported["hess_row"]), "hess_col": c_int_array(exported["hess_col"]),

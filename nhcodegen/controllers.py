@@ -35,7 +35,16 @@ class Controller(Protocol):
 
     def reset(self) -> None: ...
 
+    # run-time parameters (problems with parameters): validated, used from the next call on
+    def set_parameters(self, p) -> None: ...
+
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]: ...
+
+
+def no_parameters(problem, who: str):
+    from .errors import NhError
+
+    return NhError(f"{who}: problem {problem.name!r} has no run-time parameters; drop the parameter schedule (--param)")
 
 
 def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
@@ -67,7 +76,15 @@ class PythonMPC:
         self.solver = ocp.nlpsol(expand=expand)
         self.warm_solver = (ocp.nlpsol(expand=expand, extra=ipopt_warm_start_options())
                             if warm_start == "primal-dual" else None)
+        self.params = None if not self.problem.n_p else self.problem.p_nominal.copy()
         self.reset()
+
+    def set_parameters(self, p) -> None:
+        """The run-time parameters of the next solves (checked against their box; the warm
+        start is kept: the same NLP with other data)."""
+        if not self.problem.n_p:
+            raise no_parameters(self.problem, "parameters")
+        self.params = self.problem.check_parameters(p)
 
     def reset(self) -> None:
         self.lam_x: np.ndarray | None = None
@@ -75,11 +92,13 @@ class PythonMPC:
         self.w_opt: np.ndarray | None = None
         self.failures = 0  # consecutive failed solves since the last success
 
-    def solve(self, x: np.ndarray, w_guess: np.ndarray | None = None):
-        """One solve from state x; returns the raw solution dict and SolveInfo (no state change)."""
+    def solve(self, x: np.ndarray, w_guess: np.ndarray | None = None, params: np.ndarray | None = None):
+        """One solve from state x (at the parameters ``params``, else the controller's);
+        returns the raw solution dict and SolveInfo (no state change)."""
         ocp = self.ocp
         w0 = ocp.initial_guess(x) if w_guess is None else w_guess
-        args = dict(x0=w0, p=x, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
+        p = ocp.nlp_parameter(x, self.params if params is None else params)
+        args = dict(x0=w0, p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         solver = self.solver
         if self.warm_solver is not None and self.lam_x is not None and w_guess is not None:
             lam_g0, lam_x0 = ocp.shift_duals(self.lam_g, self.lam_x)
@@ -128,7 +147,7 @@ class PythonMPC:
         return np.clip(u0, self.problem.u_lb, self.problem.u_ub), info
 
     def predicted_states(self) -> np.ndarray | None:
-        return None if self.w_opt is None else self.ocp.states(self.w_opt)
+        return None if self.w_opt is None else self.ocp.states(self.w_opt, self.params)
 
 
 def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal"):
@@ -164,6 +183,9 @@ class ImitationController:
 
     def reset(self) -> None:
         pass
+
+    def set_parameters(self, p) -> None:
+        raise no_parameters(self.problem, "the imitation controller")
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
         t0 = time.perf_counter()

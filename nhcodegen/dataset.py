@@ -3,7 +3,8 @@
 Sampling: with probability ``fresh_prob`` a state is drawn
 uniformly from the problem's sampling box; otherwise the chain continues from the
 previous solution's x_1, warm-started by shifting it. A failed solve is not stored and
-is followed by a fresh draw. The work is split into independent chains, each with its
+is followed by a fresh draw. A problem with run-time parameters draws them uniformly from
+their box with every fresh state and keeps them along the chain (stored as ``P``). The work is split into independent chains, each with its
 own child of one ``numpy.random.SeedSequence``: the chain count is fixed by the data
 size, not by the number of workers, so the same seed gives the same file on any machine
 with any ``--workers``.
@@ -81,9 +82,9 @@ class PythonEngine:
         self.ocp = OCP(problem, OCPSpec("phi_gamma", spec.horizon, spec.tail, spec.gamma))
         self.mpc, self.w = PythonMPC(self.ocp), None
 
-    def solve(self, x: np.ndarray, fresh: bool):
+    def solve(self, x: np.ndarray, fresh: bool, params: np.ndarray | None = None):
         guess = None if fresh or self.w is None else self.ocp.shift(self.w)
-        sol, info = self.mpc.solve(x, guess)
+        sol, info = self.mpc.solve(x, guess, params)
         if not info.success:
             self.w = None
             return None, None, info
@@ -100,9 +101,11 @@ class CEngine:
 
         self.controller = CController(build_dir)
 
-    def solve(self, x: np.ndarray, fresh: bool):
+    def solve(self, x: np.ndarray, fresh: bool, params: np.ndarray | None = None):
         if fresh:
             self.controller.reset()
+        if params is not None:
+            self.controller.set_parameters(params)
         _, info = self.controller(x)
         if not info.success:
             self.controller.reset()
@@ -139,31 +142,41 @@ def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.nd
     rng = np.random.default_rng(seed_seq)
     lo = problem.sample_center - problem.sample_halfwidth
     hi = problem.sample_center + problem.sample_halfwidth
-    X, U, iters, fresh_flags = [], [], [], []
+    X, U, P, iters, fresh_flags = [], [], [], [], []
     failures = 0
-    x, fresh = rng.uniform(lo, hi), True
+
+    def draw():  # a fresh state, and fresh parameters with it (drawn after the state: without
+        # parameters the random stream is the one of before)
+        x = rng.uniform(lo, hi)
+        return x, (rng.uniform(problem.p_lb, problem.p_ub) if problem.n_p else None)
+
+    (x, params), fresh = draw(), True
     reported = 0
     while len(X) < n:
-        states, inputs, info = engine.solve(x, fresh)
+        states, inputs, info = engine.solve(x, fresh, params)
         if info.success:
             X.append(states)
             U.append(inputs)
+            P.append(params)
             iters.append(info.iterations)
             fresh_flags.append(fresh)
             if rng.uniform() < fresh_prob:
-                x, fresh = rng.uniform(lo, hi), True
+                (x, params), fresh = draw(), True
             else:
                 x, fresh = X[-1][1].copy(), False
         else:
             failures += 1
-            x, fresh = rng.uniform(lo, hi), True
+            (x, params), fresh = draw(), True
         if queue is not None and len(X) - reported >= 20:
             queue.put(len(X) - reported)
             reported = len(X)
     if queue is not None and len(X) > reported:
         queue.put(len(X) - reported)
-    return {"X": np.array(X), "U": np.array(U), "iterations": np.array(iters, dtype=np.int64),
-            "fresh": np.array(fresh_flags), "failures": np.int64(failures), "chain": np.int64(chain_id)}
+    out = {"X": np.array(X), "U": np.array(U), "iterations": np.array(iters, dtype=np.int64),
+           "fresh": np.array(fresh_flags), "failures": np.int64(failures), "chain": np.int64(chain_id)}
+    if problem.n_p:
+        out["P"] = np.array(P)
+    return out
 
 
 def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress: bool = True,
@@ -210,7 +223,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         chunk = [r for (s, _), r in zip(jobs, results) if s == split]
         if not chunk:
             continue
-        splits[split] = {k: np.concatenate([r[k] for r in chunk]) for k in ("X", "U", "iterations", "fresh")}
+        keys = ("X", "U", "iterations", "fresh") + (("P",) if problem.n_p else ())
+        splits[split] = {k: np.concatenate([r[k] for r in chunk]) for k in keys}
         splits[split]["chain"] = np.concatenate([np.full(len(r["X"]), r["chain"]) for r in chunk])
 
     # the point of Phi_gamma: every stored tail state lies in the tightened box
@@ -273,6 +287,10 @@ class Dataset:
         if f"{name}_X" not in self.arrays:
             raise NhError(f"data set has no {name!r} split; regenerate it with --val > 0")
         return self.arrays[f"{name}_X"], self.arrays[f"{name}_U"]
+
+    def parameters(self, name: str) -> np.ndarray | None:
+        """The run-time parameters of each sample of a split (None for a problem without them)."""
+        return self.arrays.get(f"{name}_P")
 
 
 def load_dataset(path: str | Path) -> Dataset:

@@ -1,7 +1,8 @@
 """The networks that ship with the package (trained by the project's own pipeline).
 
-The pendulum networks for (M, tail) = (8, 22) live in ``nhcodegen/data``; their
-metadata holds the exact ``datagen`` and ``train`` commands that produced them.
+The pendulum networks for (M, tail) = (8, 22) live in ``nhcodegen/data``, and the state network
+of ``examples/models/pendulum_setpoint.py`` (trained over its setpoint p_ref); their metadata
+holds the exact ``datagen`` and ``train`` commands that produced them.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from .errors import NhError
 
 SHIPPED = {("pendulum", "state", 8, 22): "pendulum_state_8_22.npz",
            ("pendulum", "cost", 8, 22): "pendulum_cost_8_22.npz",
-           ("pendulum", "imitation", 8, 22): "pendulum_imitation_8_22.npz"}
+           ("pendulum", "imitation", 8, 22): "pendulum_imitation_8_22.npz",
+           ("pendulum_setpoint", "state", 8, 22): "pendulum_setpoint_state_8_22.npz"}
 
 
 def controller_network(problem, controller: str, horizon: int, tail: int, model: str | None):

@@ -5,7 +5,9 @@ Decision vector (interleaved, which keeps the KKT matrix banded)::
     w = [x_0, u_0, x_1, u_1, ..., x_{M-1}, u_{M-1}, x_M]
 
 Constraints ``g = [x_0 - x_init, x_{k+1} - F(x_k, u_k) (k < M), tail bounds]``; the
-initial state is the parameter ``p = x_init``, so one NLP serves every solve.
+initial state is the parameter ``p = x_init``, so one NLP serves every solve. A problem
+with run-time parameters appends them: ``p = [x_init; params]`` (fixed data of each solve:
+the dynamics, the references and the network's input (x_M, params) depend on them).
 
 Variants (``controller``; the table is :mod:`nhcodegen.variants`, and the terms below are
 composed from its properties, never from a variant's name). Costs weigh deviations from the
@@ -35,7 +37,7 @@ import numpy as np
 from . import variants
 from .errors import NhError
 from .network import MLP
-from .problem import Problem
+from .problem import Problem, check_network_parameters
 from .variants import NETWORK_KIND, OPTIMISING
 # nh-soft: weight of the penalty per unit of violation relative to the box half-width,
 # rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty (exact once rho
@@ -136,22 +138,29 @@ class OCP:
         self.n_w = M * (nx + nu) + nx
 
         w = ca.MX.sym("w", self.n_w)
-        p = ca.MX.sym("x_init", nx)
+        n_p = problem.n_p
+        p = ca.MX.sym("x_init", nx) if not n_p else ca.MX.sym("p", nx + n_p)
+        x_init = p if not n_p else p[:nx]
+        self.params = [] if not n_p else [p[nx:]]  # extra argument of the step, reference and network
         xs = [w[int(i[0]): int(i[-1]) + 1] for i in self.x_index]
         us = [w[int(i[0]): int(i[-1]) + 1] for i in self.u_index]
         step = problem.step_function()
         # sparse: structural zeros of the weights are skipped in every product and derivative
         Q, R, P = (ca.sparsify(ca.DM(a)) for a in (problem.Q, problem.R, problem.P))
         # every cost weighs the deviation from the reference; the boxes bound the real values
-        x_ref, u_ref = ca.DM(problem.x_ref), ca.DM(problem.u_ref)
-        dxs = [x - x_ref if problem.x_ref.any() else x for x in xs]
-        dus = [u - u_ref if problem.u_ref.any() else u for u in us]
+        if n_p:
+            x_ref, u_ref = problem.reference(*self.params)
+            dxs, dus = [x - x_ref for x in xs], [u - u_ref for u in us]
+        else:
+            x_ref, u_ref = ca.DM(problem.x_ref), ca.DM(problem.u_ref)
+            dxs = [x - x_ref if problem.x_ref.any() else x for x in xs]
+            dus = [u - u_ref if problem.u_ref.any() else u for u in us]
 
         f = 0
-        g = [xs[0] - p]
+        g = [xs[0] - x_init]
         for k in range(M):
             f += ca.bilin(Q, dxs[k], dxs[k]) + ca.bilin(R, dus[k], dus[k])
-            g.append(step(xs[k], us[k]) - xs[k + 1])
+            g.append(step(xs[k], us[k], *self.params) - xs[k + 1])
         lbw = np.tile(np.concatenate([problem.x_lb, problem.u_lb]), M)
         ubw = np.tile(np.concatenate([problem.x_ub, problem.u_ub]), M)
         lbw, ubw = np.concatenate([lbw, problem.x_lb]), np.concatenate([ubw, problem.x_ub])
@@ -168,22 +177,26 @@ class OCP:
             for k in range(spec.horizon + 1, M + 1):
                 lbw[self.x_index[k]] = problem.x_lb + spec.gamma
                 ubw[self.x_index[k]] = problem.x_ub - spec.gamma
+        # the network's input: x_M, then the parameters (a network trained over their box)
+        net_in = xs[M] if not n_p else ca.vertcat(xs[M], *self.params)
+        # the functions of the network's value get the NLP's p too when the costs depend on it
+        cost_args = [] if not n_p else [p]
         if variant.tail == variants.TAIL_STATES:
-            tail = self.network.casadi_function("tail_net")(xs[M])
-            self.tail_function = ca.Function("tail_states", [w], [tail])
+            tail = self.network.casadi_function("tail_net")(net_in)
+            self.tail_function = ca.Function("tail_states", [w, *cost_args], [tail])
             y = ca.MX.sym("y", nx * spec.tail)
             f += self._tail_terms(tail, variant.tail_bounds)
-            self._net_cost = ca.Function("net_cost", [y], [self._tail_terms(y, variant.tail_bounds)])
+            self._net_cost = ca.Function("net_cost", [y, *cost_args], [self._tail_terms(y, variant.tail_bounds)])
             self._net_rows = variant.tail_bounds == variants.BOUNDS_HARD
             if self._net_rows:
                 g.append(tail)
                 lbg.append(np.tile(problem.x_lb, spec.tail))
                 ubg.append(np.tile(problem.x_ub, spec.tail))
         elif variant.network == "cost":
-            c = self.network.casadi_function("tail_cost_net")(xs[M])
+            c = self.network.casadi_function("tail_cost_net")(net_in)
             f += c[0] + c[1]
             y = ca.MX.sym("y", 2)
-            self._net_cost = ca.Function("net_cost", [y], [y[0] + y[1]])
+            self._net_cost = ca.Function("net_cost", [y, *cost_args], [y[0] + y[1]])
 
         self.w, self.p, self.f, self.g = w, p, f, ca.vertcat(*g)
         self.lbw, self.ubw = lbw, ubw
@@ -196,11 +209,11 @@ class OCP:
         stage weighted by P), plus, for soft tail bounds, the penalty on their violation."""
         p, nx, n = self.problem, self.nx, self.spec.tail
         Q, P = (ca.sparsify(ca.DM(a)) for a in (p.Q, p.P))
-        x_ref = ca.DM(p.x_ref)
+        x_ref = ca.DM(p.x_ref) if not p.n_p else p.reference(*self.params)[0]
         cost = 0
         for j in range(n):
             xt = tail[j * nx:(j + 1) * nx]
-            xt = xt - x_ref if p.x_ref.any() else xt
+            xt = xt - x_ref if p.n_p or p.x_ref.any() else xt
             cost += ca.bilin(P if j == n - 1 else Q, xt, xt)
         if bounds == variants.BOUNDS_SOFT:
             lo, hi = np.tile(p.x_lb, n), np.tile(p.x_ub, n)
@@ -220,8 +233,10 @@ class OCP:
         n_out = {"state": self.nx * self.spec.tail, "cost": 2}[kind]
         if self.network.kind != kind:
             raise NhError(f"network: is a {self.network.kind!r} network, controller {self.spec.controller!r} needs {kind!r}")
-        if self.network.n_in != self.nx or self.network.n_out != n_out:
-            raise NhError(f"network: maps {self.network.n_in} -> {self.network.n_out}, the {self.spec.controller} controller with tail {self.spec.tail} needs {self.nx} -> {n_out}")
+        check_network_parameters(self.network.metadata, self.problem)
+        n_in = self.nx + self.problem.n_p
+        if self.network.n_in != n_in or self.network.n_out != n_out:
+            raise NhError(f"network: maps {self.network.n_in} -> {self.network.n_out}, the {self.spec.controller} controller with tail {self.spec.tail} needs {n_in} -> {n_out}")
 
     # ---- solver construction ------------------------------------------------
     def nlpsol(self, *, expand: bool = True, extra: dict[str, Any] | None = None) -> ca.Function:
@@ -264,8 +279,15 @@ class OCP:
         f_stage, g_stage = self._stage_nlp
         n_stage, n_y = g_stage.shape[0], self._net_cost.sparsity_in(0).nnz()
         y, J, Hc = ca.MX.sym("y", n_y), ca.MX.sym("J", n_y, nx), ca.MX.sym("Hc", nx, nx)
+        J_in, Hc_in, cost_args = J, Hc, []
+        if self.problem.n_p:
+            # the kernel differentiates in all of the network's inputs (x_M, params); only the
+            # x_M block enters the NLP (the parameters are data)
+            n_in = nx + self.problem.n_p
+            J_in, Hc_in, cost_args = ca.MX.sym("J", n_y, n_in), ca.MX.sym("Hc", n_in, n_in), [p]
+            J, Hc = J_in[:, :nx], Hc_in[:nx, :nx]
         sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
-        cost = self._net_cost(y)
+        cost = self._net_cost(y, *cost_args)
         dcost = ca.gradient(cost, y)
         d2cost = ca.hessian(cost, y)[0]
 
@@ -287,11 +309,12 @@ class OCP:
         return {
             "nlp_f": ca.Function("nlp_f", [w, p, y], [f_stage + cost], xy, ["f"]),
             "nlp_g": ca.Function("nlp_g", [w, p, y], [g], xy, ["g"]),
-            "nlp_grad_f": ca.Function("nlp_grad_f", [w, p, y, J], [f_stage + cost, grad_f], [*xy, "J"], ["f", "grad_f_x"]),
-            "nlp_jac_g": ca.Function("nlp_jac_g", [w, p, y, J], [g, jac_g], [*xy, "J"], ["g", "jac_g_x"]),
-            "nlp_hess_l": ca.Function("nlp_hess_l", [w, p, sigma, lam_g, y, J, Hc], [hess],
+            "nlp_grad_f": ca.Function("nlp_grad_f", [w, p, y, J_in], [f_stage + cost, grad_f], [*xy, "J"], ["f", "grad_f_x"]),
+            "nlp_jac_g": ca.Function("nlp_jac_g", [w, p, y, J_in], [g, jac_g], [*xy, "J"], ["g", "jac_g_x"]),
+            "nlp_hess_l": ca.Function("nlp_hess_l", [w, p, sigma, lam_g, y, J_in, Hc_in], [hess],
                                       ["x", "p", "lam_f", "lam_g", "y", "J", "Hc"], ["triu_hess_gamma_x_x"]),
-            "tail_adjoint": ca.Function("tail_adjoint", [y, sigma, lam_g], [c], ["y", "lam_f", "lam_g"], ["c"]),
+            "tail_adjoint": ca.Function("tail_adjoint", [y, sigma, lam_g, *cost_args], [c],
+                                        ["y", "lam_f", "lam_g", "p"][:3 + len(cost_args)], ["c"]),
         }
 
     # ---- structure ---------------------------------------------------------------
@@ -371,11 +394,20 @@ class OCP:
         tail_shifted = tail[np.minimum(np.arange(1, len(tail) + 1), len(tail) - 1)] if len(tail) else tail
         return np.concatenate([shifted.reshape(-1), tail_shifted.reshape(-1)]), self.shift(np.asarray(lam_x, dtype=float))
 
-    def states(self, w: np.ndarray) -> np.ndarray:
-        """Predicted states x_0..x_M (M+1, nx), followed by the network tail if there is one."""
+    def nlp_parameter(self, x_init: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """The NLP's p: x_init, followed by the run-time parameters (nominal if None) when the problem has them."""
+        if not self.problem.n_p:
+            return np.asarray(x_init, dtype=float)
+        params = self.problem.p_nominal if params is None else params
+        return np.concatenate([np.asarray(x_init, dtype=float).reshape(-1), np.asarray(params, dtype=float).reshape(-1)])
+
+    def states(self, w: np.ndarray, params: np.ndarray | None = None) -> np.ndarray:
+        """Predicted states x_0..x_M (M+1, nx), followed by the network tail if there is one
+        (the network's tail at the parameters ``params``, nominal if None)."""
         xs = np.array([w[i] for i in self.x_index])
         if self.tail_function is not None:
-            tail = np.asarray(self.tail_function(w)).reshape(self.spec.tail, self.nx)
+            extra = [self.nlp_parameter(xs[0], params)] if self.problem.n_p else []
+            tail = np.asarray(self.tail_function(w, *extra)).reshape(self.spec.tail, self.nx)
             xs = np.vstack([xs, tail])
         return xs
 

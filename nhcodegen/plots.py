@@ -32,9 +32,15 @@ def plot_closed_loops(results: Sequence, path: str | Path, title: str = "") -> P
         ts = np.arange(len(r.solve_time)) * problem.ts
         axes[-1].plot(ts, r.solve_time * 1e3, label=label)
     unit = lambda units, i: f" [{units[i]}]" if units and units[i] else ""  # noqa: E731
+    # with run-time parameters the reference moves with them: drawn as it was in force
+    moving = getattr(results[0], "parameters", None) is not None
+    x_refs = results[0].references()[0] if moving else None
+    t_ref = np.arange(len(results[0].states)) * problem.ts
     for i, name in enumerate(problem.state_names):
         axes[i].set_ylabel(name + unit(problem.state_units, i))
-        if problem.x_ref[i]:
+        if moving and np.ptp(x_refs[:, i]) > 0:
+            axes[i].step(t_ref, x_refs[:, i], where="post", color="grey", linestyle="--", linewidth=0.8, label="reference")
+        elif problem.x_ref[i]:
             axes[i].axhline(problem.x_ref[i], color="grey", linestyle="--", linewidth=0.8)
     for j, name in enumerate(problem.input_names):
         ax = axes[problem.nx + j]

@@ -85,6 +85,12 @@ class Problem:
     substeps per interval. sample_center/sample_halfwidth: the box that data
     generation draws fresh initial states from (centre default: x_ref, clipped to the state box).
     state_units/input_units: optional unit strings, for tables and plots.
+    parameters: names of run-time parameters p (a setpoint, a mass, ...), each with a finite
+    box [p_lb, p_ub] and a nominal value p_nominal (the value until one is set). With
+    parameters, the dynamics take (x, u, p), and x_ref / u_ref may be callables (or
+    one-input casadi.Functions) of p: a setpoint is a parameter used in the reference.
+    The boxes, weights and sampling box do not depend on p. Without parameters nothing
+    changes: same description, same digest, same generated code.
     """
 
     name: str
@@ -111,6 +117,11 @@ class Problem:
     u_ref: Any = None
     state_units: Sequence[str] | None = None
     input_units: Sequence[str] | None = None
+    parameters: Sequence[str] = ()
+    p_lb: Any = None
+    p_ub: Any = None
+    p_nominal: Any = None
+    parameter_units: Sequence[str] | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
@@ -126,6 +137,7 @@ class Problem:
             if len(set(names)) != len(names):
                 raise ProblemError(f"problem.{field}: names must be unique")
             set_(field, tuple(names))
+        self._check_parameters_fields()
         nx, nu = len(self.state_names), len(self.input_names)
         if isinstance(self.ts, bool) or not isinstance(self.ts, (int, float)) or not np.isfinite(self.ts) or self.ts <= 0:
             raise ProblemError(f"problem.ts: must be a positive number of seconds, got {self.ts!r}")
@@ -156,7 +168,15 @@ class Problem:
                 set_(field, tuple(units))
         # a reference outside the boxes is allowed (a state with zero weight may be fixed
         # elsewhere); the controller then regulates to the nearest reachable point
+        if self.n_p:  # references as functions of p; x_ref / u_ref hold their nominal values
+            set_("reference", self._reference_function())
+            x_nom, u_nom = self.reference_at(self.p_nominal)
+            set_("x_ref", x_nom)
+            set_("u_ref", u_nom)
         for field, n in (("x_ref", nx), ("u_ref", nu)):
+            if callable(getattr(self, field)) and not self.n_p:
+                raise ProblemError(f"problem.{field}: a function of the parameters, but the problem has none; "
+                                   "name them in problem.parameters (with p_lb, p_ub) or give numbers")
             ref = _as_vector(np.zeros(n) if getattr(self, field) is None else getattr(self, field), n, field)
             if not np.isfinite(ref).all():
                 raise ProblemError(f"problem.{field}: must be finite")
@@ -180,19 +200,90 @@ class Problem:
             raise ProblemError("problem.sample_halfwidth: must be non-negative")
         set_("dynamics", self._check_dynamics(self.dynamics, nx, nu))
 
+    def _check_parameters_fields(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
+        names = self.parameters
+        if isinstance(names, str) or not isinstance(names, Sequence):
+            raise ProblemError("problem.parameters: must be a list of names (empty: no parameters)")
+        for n in names:
+            if not isinstance(n, str) or not _C_IDENTIFIER.match(n) or keyword.iskeyword(n):
+                raise ProblemError(f"problem.parameters: {n!r} is not a valid identifier (letters, digits, _)")
+        if len(set(names)) != len(names):
+            raise ProblemError("problem.parameters: names must be unique")
+        set_("parameters", tuple(names))
+        n = len(names)
+        if n == 0:
+            for field in ("p_lb", "p_ub", "p_nominal", "parameter_units"):
+                if getattr(self, field) not in (None, (), []):
+                    raise ProblemError(f"problem.{field}: given without problem.parameters; name the parameters")
+            return
+        for field in ("p_lb", "p_ub"):
+            if getattr(self, field) is None:
+                raise ProblemError(f"problem.{field}: the parameters need a box (p_lb, p_ub)")
+        lo, hi = _as_vector(self.p_lb, n, "p_lb"), _as_vector(self.p_ub, n, "p_ub")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise ProblemError("problem.p_lb/p_ub: the parameter box must be finite (data generation samples it)")
+        bad = np.nonzero(lo > hi)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise ProblemError(f"problem.p_lb: lower bound {lo[i]} > upper bound {hi[i]} for parameter {names[i]}")
+        nominal = _as_vector((lo + hi) / 2 if self.p_nominal is None else self.p_nominal, n, "p_nominal")
+        outside = np.nonzero((nominal < lo) | (nominal > hi))[0]
+        if outside.size:
+            i = int(outside[0])
+            raise ProblemError(f"problem.p_nominal: {names[i]} = {nominal[i]:g} lies outside its box [{lo[i]:g}, {hi[i]:g}]")
+        set_("p_lb", lo)
+        set_("p_ub", hi)
+        set_("p_nominal", nominal)
+        units = self.parameter_units
+        if units is not None:
+            if isinstance(units, str) or len(units) != n or not all(isinstance(x, str) for x in units):
+                raise ProblemError(f"problem.parameter_units: must be {n} strings (one per parameter), got {units!r}")
+            set_("parameter_units", tuple(units))
+
+    def _reference_function(self) -> ca.Function:
+        """reference(p) -> (x_ref, u_ref): each given as numbers or as a function of p."""
+        p = ca.SX.sym("p", self.n_p)
+        outs = []
+        for field, n in (("x_ref", self.nx), ("u_ref", self.nu)):
+            ref = getattr(self, field)
+            if ref is None:
+                ref = np.zeros(n)
+            if isinstance(ref, ca.Function) or callable(ref):
+                try:
+                    value = ca.vertcat(ref(p))
+                except Exception as exc:
+                    raise ProblemError(f"problem.{field}: calling it with the parameters p ({self.n_p}) failed: "
+                                       f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+                if not isinstance(value, (ca.SX, ca.MX, ca.DM)) or value.shape != (n, 1):
+                    raise ProblemError(f"problem.{field}: must give {n} values, got shape {getattr(value, 'shape', None)}")
+                value = ca.SX(value)
+            else:
+                value = ca.SX(ca.DM(_as_vector(ref, n, field)))
+            outs.append(value)
+        fn = ca.Function("reference", [p], outs, ["p"], ["x_ref", "u_ref"])
+        rng = np.random.default_rng(0)
+        for pv in [self.p_nominal, self.p_lb, self.p_ub, *rng.uniform(self.p_lb, self.p_ub, size=(16, self.n_p))]:
+            for field, value in zip(("x_ref", "u_ref"), fn(pv)):
+                if not np.isfinite(np.asarray(value)).all():
+                    raise ProblemError(f"problem.{field}: is not finite at p = {list(np.round(pv, 6))} (a point of the parameter box)")
+        return fn
+
     def _check_dynamics(self, dyn: Any, nx: int, nu: int) -> ca.Function:
         x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        p = ca.SX.sym("p", self.n_p)
+        args, spelled = ((x, u, p), "(x, u, p)") if self.n_p else ((x, u), "(x, u)")
         numeric_hint = "use CasADi functions (casadi.sin, casadi.exp, ...), not math or numpy ones, on the symbols"
         if isinstance(dyn, ca.Function):
-            if dyn.n_in() != 2 or dyn.n_out() != 1:
-                raise ProblemError("problem.dynamics: a casadi.Function must take (x, u) and return xdot")
+            if dyn.n_in() != len(args) or dyn.n_out() != 1:
+                raise ProblemError(f"problem.dynamics: a casadi.Function must take {spelled} and return xdot")
             try:
-                xdot = dyn(x, u)
+                xdot = dyn(*args)
             except Exception as exc:  # CasADi raises RuntimeError with a long message
                 raise ProblemError(f"problem.dynamics: cannot be called with x ({nx}) and u ({nu}): {str(exc).splitlines()[0]}") from None
         elif callable(dyn):
             try:
-                xdot = ca.vertcat(dyn(x, u))
+                xdot = ca.vertcat(dyn(*args))
             except TypeError as exc:
                 if re.search(r"float|real number|SX", str(exc)):
                     raise ProblemError(f"problem.dynamics: works on numbers only (TypeError: {str(exc).splitlines()[0]}); {numeric_hint}") from None
@@ -205,13 +296,13 @@ class Problem:
             shape = getattr(xdot, "shape", None)
             raise ProblemError(f"problem.dynamics: must return {nx} derivatives, got shape {shape}")
         xdot = ca.SX(xdot)
-        f = ca.Function("dynamics", [x, u], [xdot], ["x", "u"], ["xdot"])
+        f = ca.Function("dynamics", list(args), [xdot], ["x", "u", "p"][:len(args)], ["xdot"])
         # math.sin(symbol) does not raise: CasADi turns the symbol into the number NaN, which
         # then sits in the expression as a constant
         if any(f.instruction_id(k) == ca.OP_CONST and not np.isfinite(f.instruction_constant(k)) for k in range(f.n_instructions())):
             raise ProblemError(f"problem.dynamics: contains a NaN or Inf constant (a numeric-only function such as math.sin "
                                f"was applied to a CasADi symbol); {numeric_hint}")
-        self._probe_dynamics(f, ca.Function("dynamics_jac", [x, u], [ca.jacobian(xdot, ca.vertcat(x, u))]))
+        self._probe_dynamics(f, ca.Function("dynamics_jac", list(args), [ca.jacobian(xdot, ca.vertcat(x, u))]))
         return f
 
     def _probe_dynamics(self, f: ca.Function, jac: ca.Function) -> None:
@@ -229,15 +320,20 @@ class Problem:
         u_ref = np.clip(self.u_ref, self.u_lb, self.u_ub)
         us = [u_ref, u_ref, u_ref] + list(rng.uniform(self.u_lb, self.u_ub, size=(2 * n, nu)))
         X, U = np.array(xs).T, np.array(us).T
-        values = np.asarray(f.map(X.shape[1])(X, U))
-        derivs = np.asarray(jac.map(X.shape[1])(X, U)).reshape(nx, -1, X.shape[1])
+        # parameters across their box (the nominal value with the reference points)
+        PP = (np.column_stack([np.tile(self.p_nominal[:, None], 3), rng.uniform(self.p_lb, self.p_ub, size=(2 * n, self.n_p)).T])
+              if self.n_p else None)
+        args = (X, U) if PP is None else (X, U, PP)
+        values = np.asarray(f.map(X.shape[1])(*args))
+        derivs = np.asarray(jac.map(X.shape[1])(*args)).reshape(nx, -1, X.shape[1])
         for what, arr in (("is not finite", values), ("has a non-finite derivative", derivs)):
             bad = np.nonzero(~np.isfinite(arr.reshape(-1, X.shape[1])).all(axis=0))[0]
             if bad.size:
                 j = int(bad[0])
                 where = "the reference/initial state" if j < 3 else ("the sampling box" if j < 3 + n else "the state box")
                 fmt = lambda v: "[" + ", ".join(f"{a:.4g}" for a in v) + "]"  # noqa: E731
-                raise ProblemError(f"problem.dynamics: {what} at x = {fmt(X[:, j])}, u = {fmt(U[:, j])} (a point of {where}); "
+                at_p = "" if PP is None else f", p = {fmt(PP[:, j])}"
+                raise ProblemError(f"problem.dynamics: {what} at x = {fmt(X[:, j])}, u = {fmt(U[:, j])}{at_p} (a point of {where}); "
                                    "the model must be finite on the state and input boxes")
 
     # ---- derived quantities -------------------------------------------------
@@ -249,22 +345,61 @@ class Problem:
     def nu(self) -> int:
         return len(self.input_names)
 
+    @property
+    def n_p(self) -> int:
+        return len(self.parameters)
+
     def step_function(self) -> ca.Function:
-        """Discrete dynamics x_{k+1} = F(x_k, u_k): classical RK4 with ``substeps``."""
+        """Discrete dynamics x_{k+1} = F(x_k, u_k) (F(x_k, u_k, p) with parameters):
+        classical RK4 with ``substeps``."""
         x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        extra = [ca.SX.sym("p", self.n_p)] if self.n_p else []
         h = self.ts / self.substeps
-        f = self.dynamics
+        f = lambda xk: self.dynamics(xk, u, *extra)  # noqa: E731
         xk = x
         for _ in range(self.substeps):
-            k1 = f(xk, u)
-            k2 = f(xk + h / 2 * k1, u)
-            k3 = f(xk + h / 2 * k2, u)
-            k4 = f(xk + h * k3, u)
+            k1 = f(xk)
+            k2 = f(xk + h / 2 * k1)
+            k3 = f(xk + h / 2 * k2)
+            k4 = f(xk + h * k3)
             xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("step", [x, u], [xk], ["x", "u"], ["x_next"])
+        return ca.Function("step", [x, u, *extra], [xk], ["x", "u", "p"][:2 + len(extra)], ["x_next"])
 
-    def stage_cost(self, x: np.ndarray, u: np.ndarray) -> float:
-        dx, du = np.asarray(x) - self.x_ref, np.asarray(u) - self.u_ref
+    def plant(self):
+        """The numeric discrete step ``plant(x, u, p=None) -> x_next`` (p: the parameters, nominal if None)."""
+        step = self.step_function()
+        if not self.n_p:
+            return lambda x, u, p=None: np.asarray(step(x, u)).reshape(-1)
+        return lambda x, u, p=None: np.asarray(step(x, u, self.p_nominal if p is None else p)).reshape(-1)
+
+    def check_parameters(self, p: Any, where: str = "parameters") -> np.ndarray:
+        """p as n_p finite values inside the parameter box, else one line naming the first bad one."""
+        if not self.n_p:
+            raise ProblemError(f"{where}: problem {self.name!r} has no parameters")
+        try:
+            arr = np.asarray(p, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ProblemError(f"{where}: must be {self.n_p} numbers ({', '.join(self.parameters)}), got {p!r}") from None
+        if arr.size != self.n_p:
+            raise ProblemError(f"{where}: expected {self.n_p} values ({', '.join(self.parameters)}), got {arr.size}")
+        for i, name in enumerate(self.parameters):
+            if not np.isfinite(arr[i]):
+                raise ProblemError(f"{where}: {name} = {arr[i]} is not a finite number")
+            if arr[i] < self.p_lb[i] or arr[i] > self.p_ub[i]:
+                raise ProblemError(f"{where}: {name} = {arr[i]:g} lies outside its box [{self.p_lb[i]:g}, {self.p_ub[i]:g}]; "
+                                   "choose a value inside it (or widen p_lb/p_ub and retrain)")
+        return arr
+
+    def reference_at(self, p: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ref, u_ref) at the parameters p (nominal if None; the constant ones without parameters)."""
+        if not self.n_p:
+            return self.x_ref, self.u_ref
+        x_ref, u_ref = self.reference(self.p_nominal if p is None else p)
+        return np.asarray(x_ref, dtype=float).reshape(-1), np.asarray(u_ref, dtype=float).reshape(-1)
+
+    def stage_cost(self, x: np.ndarray, u: np.ndarray, p: Any = None) -> float:
+        x_ref, u_ref = self.reference_at(p)
+        dx, du = np.asarray(x) - x_ref, np.asarray(u) - u_ref
         return float(dx @ self.Q @ dx + du @ self.R @ du)
 
     def describe(self) -> dict:
@@ -289,11 +424,16 @@ class Problem:
             "state_units": None if self.state_units is None else list(self.state_units),
             "input_units": None if self.input_units is None else list(self.input_units),
             "dynamics": self.dynamics.serialize(),
+            # only with parameters: a problem without them keeps its description and digest
+            **({"parameters": list(self.parameters), "p_lb": self.p_lb.tolist(), "p_ub": self.p_ub.tolist(),
+                "p_nominal": self.p_nominal.tolist(),
+                "parameter_units": None if self.parameter_units is None else list(self.parameter_units),
+                "reference": self.reference.serialize()} if self.n_p else {}),
         }
 
     def settings(self) -> dict:
         """:meth:`describe` without the dynamics' code (for human-readable summaries)."""
-        return {k: v for k, v in self.describe().items() if k != "dynamics"}
+        return {k: v for k, v in self.describe().items() if k not in ("dynamics", "reference")}
 
     @classmethod
     def from_description(cls, description: dict, *, source: str = "the artefact") -> "Problem":
@@ -304,9 +444,13 @@ class Problem:
         if version != PROBLEM_FORMAT_VERSION:
             raise ProblemError(f"{source}: problem description version {version}, this nhcodegen reads "
                                f"{PROBLEM_FORMAT_VERSION}; remake it with this version")
-        fields = {k: v for k, v in description.items() if k not in ("format", "format_version", "dynamics")}
+        fields = {k: v for k, v in description.items() if k not in ("format", "format_version", "dynamics", "reference")}
         try:
             dynamics = ca.Function.deserialize(description["dynamics"])
+            if "reference" in description:  # references as functions of the parameters
+                ref = ca.Function.deserialize(description["reference"])
+                fields["x_ref"] = lambda p, ref=ref: ref(p)[0]
+                fields["u_ref"] = lambda p, ref=ref: ref(p)[1]
         except Exception as exc:
             raise ProblemError(f"{source}: the stored dynamics cannot be read by CasADi {ca.__version__} "
                                f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); remake it") from None
@@ -355,9 +499,26 @@ def check_same_problem(expected: Problem, given: Problem, artefact: str, given_f
                            f"{given_from} is {given.name!r} (digest {given.digest()[:12]}); use the matching problem or remake it")
 
 
+def check_network_parameters(metadata: dict, problem: Problem) -> None:
+    """Refuse a network trained without parameters for a parametric problem, or the reverse."""
+    trained_with = list(metadata.get("parameters") or [])
+    wanted = list(problem.parameters)
+    if trained_with == wanted:
+        return
+    if not trained_with:
+        raise ProblemError(f"network: was trained without parameters, problem {problem.name!r} has {', '.join(wanted)}; "
+                      "train one on a data set of this problem (nhcodegen datagen, then nhcodegen train)")
+    if not wanted:
+        raise ProblemError(f"network: was trained with parameters {', '.join(trained_with)}, problem {problem.name!r} has none; "
+                      "use a network trained for this problem")
+    raise ProblemError(f"network: was trained with parameters {', '.join(trained_with)}, problem {problem.name!r} has "
+                  f"{', '.join(wanted)}; use a network trained for this problem")
+
+
 def check_network_problem(metadata: dict, problem: Problem, artefact: str) -> None:
     """Refuse a network trained for another problem (networks that carry a description only:
     older files recorded a digest of an earlier description format)."""
+    check_network_parameters(metadata, problem)  # the likelier mistake, named as such
     if "problem_description" in metadata and metadata.get("problem_digest") != problem.digest():
         raise ProblemError(f"{artefact} was trained for problem {metadata.get('problem')!r} (digest {str(metadata.get('problem_digest'))[:12]}), "
                            f"not for {problem.name!r} (digest {problem.digest()[:12]}); pass its own problem or train one")

@@ -126,7 +126,7 @@ def _plots(out_dir: Path, c_ms: np.ndarray, py_ms: np.ndarray, ts_ms: float, tit
 
 
 def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int | None = None,
-           progress: bool = False, cross: str | Path | None = None, problem=None) -> dict[str, Any]:
+           progress: bool = False, cross: str | Path | None = None, problem=None, param: str | None = None) -> dict[str, Any]:
     """``problem`` (optional) must be the one the build was made for (it is read from the build)."""
     build_dir = Path(build_dir)
     out_dir = Path(out_dir) if out_dir else build_dir / "report"
@@ -139,7 +139,9 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
     with CController(build_dir) as c:
         problem, py = python_twin(build_dir, c.manifest, problem)
         steps = check_size("steps", problem.steps if steps is None else steps)
-        ls = lockstep(problem, py, c, steps, progress)
+        from .parameters import parse_schedule
+
+        ls = lockstep(problem, py, c, steps, progress, schedule=parse_schedule(param, problem))
         man = c.manifest
     c_ms, py_ms = ls.c_time * 1e3, ls.py_time * 1e3
     ratio = py_ms / c_ms

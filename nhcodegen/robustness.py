@@ -1,7 +1,8 @@
 """``nhcodegen robustness``: closed loops from many random initial states.
 
 Initial states are drawn (seeded) from the problem's sampling box, the distribution of
-the data set's fresh draws. Each run continues after a failed solve with the safe input,
+the data set's fresh draws; a problem with run-time parameters draws them too, uniformly
+from their box, one constant value per start (or every start runs one given schedule). Each run continues after a failed solve with the safe input,
 so the table shows both how often the controller stays feasible and what it applies
 when it does not. Checked in every run: every applied input lies in the input box, and
 the plant state after every successful solve lies in the state box (to the solver's
@@ -90,15 +91,25 @@ def initial_states(problem, starts: int, seed: int) -> np.ndarray:
     return rng.uniform(lo, hi, size=(starts, problem.nx))
 
 
-def run_start(problem, controller, x0: np.ndarray, steps: int) -> dict[str, Any]:
-    """One closed loop from x0 (continuing past failures); its record."""
-    r = run_closed_loop(problem, controller, steps=steps, x_init=x0, stop_on_failure=False)
+def initial_parameters(problem, starts: int, seed: int) -> np.ndarray | None:
+    """One parameter vector per start, uniform in the box (its own stream: the initial states
+    of a seed are the same with or without parameters)."""
+    if not problem.n_p:
+        return None
+    rng = np.random.default_rng([seed, 1])
+    return rng.uniform(problem.p_lb, problem.p_ub, size=(starts, problem.n_p))
+
+
+def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None) -> dict[str, Any]:
+    """One closed loop from x0 (continuing past failures) under the parameter schedule; its record."""
+    r = run_closed_loop(problem, controller, steps=steps, x_init=x0, stop_on_failure=False, schedule=schedule)
     causes = [cause(s) for s in r.statuses]
     ok = np.array([c is None for c in causes])
     after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
     counts = {c: int(sum(k == c for k in causes)) for c in CAUSES}
-    final = final_deviation(problem, r.states)
-    return {"x0": x0.tolist(), "failures": int((~ok).sum()), "feasible": bool(ok.all()),
+    final = final_deviation(problem, r.states, r.final_parameters)
+    extra = {} if r.parameters is None else {"p0": r.parameters[0].tolist()}
+    return {"x0": x0.tolist(), **extra, "failures": int((~ok).sum()), "feasible": bool(ok.all()),
             "failures_by_cause": counts, "first_failure_step": int(np.argmin(ok)) if not ok.all() else None,
             "first_failure_cause": causes[int(np.argmin(ok))] if not ok.all() else None,
             "max_input_violation": float(r.input_violation.max(initial=0.0)),
@@ -114,17 +125,28 @@ def run_start(problem, controller, x0: np.ndarray, steps: int) -> dict[str, Any]
 _W: dict[str, Any] = {}
 
 
-def _init(problem_spec: str, specs: Sequence[ControllerSpec], x0s: np.ndarray, steps: int, queue) -> None:
+def _init(problem_spec: str, specs: Sequence[ControllerSpec], x0s: np.ndarray, steps: int, p0s, schedule_steps, queue) -> None:
     from .problem import load_problem
 
     problem = load_problem(problem_spec)
-    _W.update(problem=problem, controllers=[s.make(problem) for s in specs], x0s=x0s, steps=steps, queue=queue)
+    _W.update(problem=problem, controllers=[s.make(problem) for s in specs], x0s=x0s, steps=steps, queue=queue,
+              p0s=p0s, schedule_steps=schedule_steps)
+
+
+def _schedule_of(i: int):
+    """Start i's parameters: the given schedule, else its drawn constant values."""
+    from .parameters import Schedule
+
+    problem = _W["problem"]
+    if _W["schedule_steps"] or _W["p0s"] is None:
+        return Schedule(problem, _W["schedule_steps"])
+    return Schedule(problem, tuple((0.0, n, float(v)) for n, v in zip(problem.parameters, _W["p0s"][i])))
 
 
 def _run_job(i: int) -> list[dict[str, Any]]:
     out = []
     for ctrl in _W["controllers"]:
-        out.append({"start": i, **run_start(_W["problem"], ctrl, _W["x0s"][i], _W["steps"])})
+        out.append({"start": i, **run_start(_W["problem"], ctrl, _W["x0s"][i], _W["steps"], _schedule_of(i))})
         if _W["queue"] is not None:
             _W["queue"].put(1)
     return out
@@ -153,11 +175,14 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendulum", starts: int = 100, seed: int = 0,
         steps: int | None = None, workers: int | None = None, progress: bool = False,
-        records: str | Path | None = None) -> dict[str, Any]:
-    """Every controller from every start; ``records``: JSON lines file, one line per (start, controller)."""
+        records: str | Path | None = None, schedule=None) -> dict[str, Any]:
+    """Every controller from every start; ``records``: JSON lines file, one line per (start, controller);
+    ``schedule``: one parameter schedule for every start (default: parameters drawn per start)."""
     from .parallel import map_with_progress
 
     x0s = initial_states(problem, starts, seed)
+    schedule_steps = () if schedule is None else schedule.steps
+    p0s = initial_parameters(problem, starts, seed) if not schedule_steps else None
     steps = problem.steps if steps is None else steps
     names = list(specs)
     workers = max(1, min(starts, workers or os.cpu_count() or 1))
@@ -168,7 +193,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
         bar = tqdm(total=starts * len(names), desc="robustness", unit="run")
     try:
         results = map_with_progress(_run_job, range(starts), workers=workers, initializer=_init,
-                                    initargs=(problem_spec, [specs[n] for n in names], x0s, steps),
+                                    initargs=(problem_spec, [specs[n] for n in names], x0s, steps, p0s, schedule_steps),
                                     on_message=bar.update if bar else None)
     finally:
         if bar:
@@ -183,6 +208,8 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
         write_text_atomic(Path(records), "\n".join(lines) + "\n")
     table = {name: summarise(runs) for name, runs in per.items()}
     return {"problem": problem.name, "starts": starts, "seed": seed, "steps": steps, "workers": workers,
+            **({} if not problem.n_p else {"parameters": "schedule " + ", ".join(f"{n}={v:g}@{t:g}" for t, n, v in schedule_steps)
+                                           if schedule_steps else "drawn per start from the box"}),
             "bound_tolerance": BOUND_TOLERANCE, "stable_tol": STABLE_TOL, "table": table,
             "agreement": backend_agreement(specs, table), "records": None if records is None else str(records), "runs": per}
 

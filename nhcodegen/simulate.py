@@ -6,7 +6,9 @@ solver's predicted iterate. The trajectory cost is
     J = sum_{t < T} (x_t - x_ref)' Q (x_t - x_ref) + (u_t - u_ref)' R (u_t - u_ref)
 
 over the steps taken; the run stops at the first failed solve, and J sums the
-steps before it.
+steps before it. With run-time parameters (a :class:`~nhcodegen.parameters.Schedule`), the
+controller gets the parameters in force at each step before it solves, the plant runs with
+them, and x_ref, u_ref are the references at them.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from .controllers import Controller
+from .errors import NhError
 from .problem import Problem
 
 # Violations below this are the solver's own tolerance (IPOPT relaxes bounds by
@@ -38,9 +41,10 @@ def solve_time_stats(ms) -> dict[str, Any]:
             "max": float(ms.max()), "max_after_first": float(ms[1:].max()) if ms.size > 1 else None}
 
 
-def final_deviation(problem: Problem, states: np.ndarray) -> float:
-    """max-norm of x_T - x_ref: how far from the regulated point the closed loop ends."""
-    return float(np.abs(np.asarray(states)[-1] - problem.x_ref).max())
+def final_deviation(problem: Problem, states: np.ndarray, params: np.ndarray | None = None) -> float:
+    """max-norm of x_T - x_ref (at the parameters in force at the end): how far from the
+    regulated point the closed loop ends."""
+    return float(np.abs(np.asarray(states)[-1] - problem.reference_at(params)[0]).max())
 
 
 @dataclasses.dataclass
@@ -55,6 +59,7 @@ class ClosedLoop:
     iterations: np.ndarray
     statuses: list[str]
     first_failure_step: int | None
+    parameters: np.ndarray | None = None  # (steps_taken + 1, n_p): in force at x_0 .. x_T (problems with parameters)
 
     @property
     def steps_taken(self) -> int:
@@ -64,10 +69,26 @@ class ClosedLoop:
     def feasible(self) -> bool:
         return self.first_failure_step is None
 
+    def references(self) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref and u_ref in force at each state x_0 .. x_T (constant without parameters)."""
+        p, n = self.problem, len(self.states)
+        if self.parameters is None:
+            return np.tile(p.x_ref, (n, 1)), np.tile(p.u_ref, (n, 1))
+        refs = [p.reference_at(q) for q in self.parameters]
+        return np.array([r[0] for r in refs]), np.array([r[1] for r in refs])
+
+    @property
+    def final_parameters(self) -> np.ndarray | None:
+        return None if self.parameters is None else self.parameters[-1]
+
     @property
     def cost(self) -> float:
         p = self.problem
-        x, u = self.states[: self.steps_taken] - p.x_ref, self.inputs - p.u_ref
+        if self.parameters is None:
+            x, u = self.states[: self.steps_taken] - p.x_ref, self.inputs - p.u_ref
+        else:
+            x_ref, u_ref = self.references()
+            x, u = self.states[: self.steps_taken] - x_ref[: self.steps_taken], self.inputs - u_ref[: self.steps_taken]
         return float(np.einsum("ti,ij,tj->", x, p.Q, x) + np.einsum("ti,ij,tj->", u, p.R, u))
 
     @property
@@ -99,19 +120,32 @@ class ClosedLoop:
             "bound_tolerance": BOUND_TOLERANCE,
             "bounds_respected": bool(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0)) <= BOUND_TOLERANCE),
             "final_state": self.states[-1].tolist(),
-            "final_state_norm": final_deviation(self.problem, self.states),
-            "stabilised": final_deviation(self.problem, self.states) < STABILISED_TOL,
+            "final_state_norm": final_deviation(self.problem, self.states, self.final_parameters),
+            "stabilised": final_deviation(self.problem, self.states, self.final_parameters) < STABILISED_TOL,
+            **({} if self.parameters is None else {"final_parameters": dict(zip(self.problem.parameters,
+                                                                               self.final_parameters.tolist()))}),
         }
 
 
 def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | None = None,
                     x_init: np.ndarray | None = None, progress: bool = False,
-                    stop_on_failure: bool = True) -> ClosedLoop:
+                    stop_on_failure: bool = True, schedule=None) -> ClosedLoop:
+    """``schedule``: the run-time parameters over time (a parameters.Schedule; None: nominal
+    throughout); for a problem without parameters it must be None or empty."""
+    from .parameters import Schedule
+
     steps = problem.steps if steps is None else steps
     x = np.array(problem.x_init if x_init is None else x_init, dtype=float)
-    plant = problem.step_function()
+    schedule = schedule or Schedule(problem)
+    if not problem.n_p and not schedule.empty:
+        raise NhError(f"parameter schedule: problem {problem.name!r} has no run-time parameters")
+    plant = problem.plant()
     controller.reset()
+    params = schedule.at(0.0)
+    if params is not None:
+        controller.set_parameters(params)
     states, inputs, times, iters, statuses = [x.copy()], [], [], [], []
+    in_force = [params]
     failure = None
     bar = None
     if progress:
@@ -120,6 +154,10 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
         bar = tqdm(total=steps, desc=f"{controller.name} [{controller.backend}]", unit="step", leave=False)
     try:
         for t in range(steps):
+            now = schedule.at(t * problem.ts)
+            if params is not None and not np.array_equal(now, params):
+                params = now
+                controller.set_parameters(params)
             u, info = controller(x)
             times.append(info.solve_time)
             iters.append(info.iterations)
@@ -129,7 +167,8 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
                 if stop_on_failure:
                     break
             u = np.asarray(u, dtype=float).reshape(problem.nu)
-            x = np.asarray(plant(x, u)).reshape(-1)
+            x = plant(x, u, params)
+            in_force.append(None if params is None else schedule.at((t + 1) * problem.ts))  # at the time of x
             states.append(x.copy())
             inputs.append(u.copy())
             if bar:
@@ -139,4 +178,4 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
             bar.close()
     return ClosedLoop(problem, controller.name, controller.backend, steps, np.array(states),
                       np.array(inputs).reshape(-1, problem.nu), np.array(times), np.array(iters, dtype=int),
-                      statuses, failure)
+                      statuses, failure, None if params is None else np.array(in_force))

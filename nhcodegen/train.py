@@ -5,6 +5,9 @@
              x and u as deviations from the problem's reference (x_ref, u_ref)
 * imitation: x_0 -> u_0
 
+With run-time parameters p (drawn over their box by datagen) the state and cost networks
+take (x_M, p): the tail depends on the setpoint or the model parameter.
+
 Inputs and outputs are standardised inside the model (saved with it), the loss is MSE
 on standardised labels, the optimiser Adam. Seeds train in parallel processes with
 one torch thread each: a 3 x 32 MLP is far too small for intra-op threading to pay,
@@ -58,15 +61,27 @@ class TrainSpec:
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
     X, U = data.split(split)
     M = data.horizon
+    P = data.parameters(split)
+    if problem.n_p and P is None:
+        raise NhError(f"data set: has no parameters, problem {problem.name!r} has {', '.join(problem.parameters)}; regenerate it")
+    x_M = X[:, M] if not problem.n_p else np.hstack([X[:, M], P])
     if kind == "state":
-        return X[:, M], X[:, M + 1:].reshape(len(X), -1)
+        return x_M, X[:, M + 1:].reshape(len(X), -1)
     if kind == "cost":
-        tail = X[:, M + 1:] - problem.x_ref
+        if problem.n_p:  # the reference at each sample's parameters
+            refs = [problem.reference_at(p) for p in P]
+            x_ref, u_ref = np.array([r[0] for r in refs])[:, None, :], np.array([r[1] for r in refs])[:, None, :]
+        else:
+            x_ref, u_ref = problem.x_ref, problem.u_ref
+        tail = X[:, M + 1:] - x_ref
         state_cost = np.einsum("ski,ij,skj->s", tail[:, :-1], problem.Q, tail[:, :-1])
         state_cost += np.einsum("si,ij,sj->s", tail[:, -1], problem.P, tail[:, -1])
-        du = U[:, M:] - problem.u_ref
+        du = U[:, M:] - u_ref
         input_cost = np.einsum("ski,ij,skj->s", du, problem.R, du)
-        return X[:, M], np.stack([state_cost, input_cost], axis=1)
+        return x_M, np.stack([state_cost, input_cost], axis=1)
+    if problem.n_p:
+        raise NhError(f"kind imitation: not available for a problem with parameters ({', '.join(problem.parameters)}); "
+                      "train a state or cost network", args_named=("kind",))
     return X[:, 0], U[:, 0]
 
 
@@ -142,7 +157,30 @@ def evaluate(net: MLP, problem: Problem, data: Dataset, kind: str, gamma: float)
         metrics.update(assumption1_max_inf_error=float(err.max()), assumption1_gamma=gamma,
                        assumption1_fraction_within_gamma=float(np.mean(err < gamma)),
                        assumption1_holds_on_val=bool(err.max() < gamma))
+    if problem.n_p:  # over the parameter box: the same figures per quarter of each parameter's range
+        metrics["over_parameters"] = parameter_box_metrics(problem, data.parameters("val"), yv, pred, kind, gamma)
     return metrics
+
+
+def parameter_box_metrics(problem: Problem, P: np.ndarray, y: np.ndarray, pred: np.ndarray, kind: str,
+                          gamma: float, bins: int = 4) -> dict[str, list[dict[str, Any]]]:
+    """R^2 (and for a state network the Assumption-1 error) of the validation samples in each
+    of ``bins`` equal slices of every parameter's box: where over the box the network is worse."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for i, name in enumerate(problem.parameters):
+        edges = np.linspace(problem.p_lb[i], problem.p_ub[i], bins + 1)
+        rows = []
+        for b in range(bins):
+            sel = (P[:, i] >= edges[b]) & ((P[:, i] < edges[b + 1]) if b < bins - 1 else (P[:, i] <= edges[b + 1]))
+            row: dict[str, Any] = {"range": [float(edges[b]), float(edges[b + 1])], "samples": int(sel.sum())}
+            if sel.sum() >= 2:
+                row["r2"] = r2_score(y[sel], pred[sel])
+                if kind == "state":
+                    err = np.abs(pred[sel] - y[sel]).max(axis=1)
+                    row.update(max_inf_error=float(err.max()), fraction_within_gamma=float(np.mean(err < gamma)))
+            rows.append(row)
+        out[name] = rows
+    return out
 
 
 def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: int) -> dict[str, Any]:
@@ -178,6 +216,8 @@ def network_metadata(problem: Problem, spec: TrainSpec, result: dict[str, Any], 
     """What a saved network says about itself: its problem (embedded), the data and the exact
     commands that made it, its training settings and metrics (``result`` of :func:`train_one_seed`)."""
     return {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
+            **({"parameters": list(problem.parameters), "p_lb": problem.p_lb.tolist(), "p_ub": problem.p_ub.tolist()}
+               if problem.n_p else {}),
             "problem_digest": problem.digest(), "problem_description": problem.describe(),
             "state_names": list(problem.state_names), "horizon": horizon, "tail": tail, "gamma": gamma,
             "data_hash": data_hash, "data_command": data_command, "train_command": train_command,
@@ -192,6 +232,8 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
     x, y = features_labels(problem, data, spec.kind, "train")
     t0 = time.perf_counter()
     net = fit(x, y, spec, seed, progress)
+    if problem.n_p:  # what the controllers check a network's inputs against (as its saved metadata says)
+        net.metadata["parameters"] = list(problem.parameters)
     seconds = time.perf_counter() - t0
     metrics = evaluate(net, problem, data, spec.kind, float(data.meta["gamma"]))
     cl = closed_loop_rank(net, problem, spec.kind, data.horizon, data.tail)

@@ -7,6 +7,9 @@
     the Python twin warm-starts the same way (PythonMPC "primal-dual").
     Compared: status, iterations, u0, objective, predicted trajectory (incl. the tail).
 (b) End to end: the C closed loop on its own against the Python closed loop.
+Both run under one parameter schedule (problems with run-time parameters): by default every
+parameter steps at half of the run, so the change of parameters in the middle of a warm-
+started run is compared too.
 """
 
 from __future__ import annotations
@@ -82,13 +85,28 @@ class Lockstep:
     solved_both: np.ndarray  # both sides returned a successful solve at this step
 
 
-def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_first_on_odd: bool = True) -> Lockstep:
+def default_schedule(problem, steps: int):
+    """Every parameter steps at half of the run, from its nominal value to halfway towards the
+    farther bound of its box: verify compares a change of parameters in a warm-started run."""
+    from .parameters import Schedule
+
+    if not problem.n_p:
+        return Schedule(problem)
+    t = (steps // 2) * problem.ts
+    far = np.where(problem.p_ub - problem.p_nominal >= problem.p_nominal - problem.p_lb, problem.p_ub, problem.p_lb)
+    return Schedule(problem, tuple((t, n, float(v)) for n, v in zip(problem.parameters, (problem.p_nominal + far) / 2)))
+
+
+def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_first_on_odd: bool = True,
+             schedule=None) -> Lockstep:
     """Drive both controllers through the Python closed loop's states, interleaving them
-    (C first on even steps, Python first on odd ones) so machine noise hits both alike."""
-    plant = problem.step_function()
+    (C first on even steps, Python first on odd ones) so machine noise hits both alike;
+    ``schedule``: the run-time parameters over time, given to both before each step's solves."""
+    plant = problem.plant()
     py.reset()
     c.reset()
     x = problem.x_init.copy()
+    params = None
     rec: dict[str, list] = {k: [] for k in ("states", "c_time", "py_time", "c_iter", "py_iter", "same", "du", "dobj", "dtraj", "ok")}
     bar = None
     if progress:
@@ -96,6 +114,12 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
 
         bar = tqdm(total=steps, desc="verify lockstep", unit="step", leave=False)
     for t in range(steps):
+        if schedule is not None and problem.n_p:
+            now = schedule.at(t * problem.ts)
+            if params is None or not np.array_equal(now, params):
+                params = now
+                py.set_parameters(params)
+                c.set_parameters(params)
         if c_first_on_odd and t % 2:
             u_py, i_py = py(x)
             u_c, i_c = c(x)
@@ -113,7 +137,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
         rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
         pred_c = c.predicted()
         if i_py.success and pred_c is not None:
-            xs_py = py.ocp.states(py.w_opt)
+            xs_py = py.ocp.states(py.w_opt, py.params)
             us_py = py.ocp.inputs(py.w_opt)
             # scaled by max(1, |value|): an input on its bound (80 N) may differ by IPOPT's
             # bound relaxation (1e-8 relative) between IPOPT versions
@@ -125,7 +149,7 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
             bar.update()
         if not i_py.success:
             break
-        x = np.asarray(plant(x, u_py)).reshape(-1)
+        x = plant(x, u_py, params)
     if bar:
         bar.close()
     return Lockstep(np.array(rec["states"]), np.array(rec["c_time"]), np.array(rec["py_time"]), np.array(rec["c_iter"]),
@@ -133,8 +157,12 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
                     np.array(rec["dtraj"]), np.array(rec["ok"], dtype=bool))
 
 
-def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False, problem=None) -> dict[str, Any]:
-    """Lockstep and closed-loop comparison; ``problem`` (optional) must be the build's."""
+def verify(build_dir: str | Path, steps: int | None = None, progress: bool = False, problem=None,
+           param: str | None = None) -> dict[str, Any]:
+    """Lockstep and closed-loop comparison; ``problem`` (optional) must be the build's; ``param``:
+    the parameter schedule (``NAME=VALUE[@TIME],...``; default :func:`default_schedule`)."""
+    from .parameters import parse_schedule
+
     build_dir = Path(build_dir)
     c = CController(build_dir)
     try:
@@ -142,17 +170,18 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         steps = problem.steps if steps is None else steps
         if steps < 1:
             raise NhError(f"--steps {steps}: must be a positive integer")
+        schedule = parse_schedule(param, problem) if param else default_schedule(problem, steps)
         t0 = time.perf_counter()
         # the twin solves with the tail-bound rows every time: so does the lockstep (the lazy tail
         # bounds of the C controller as built give the same solutions, compared in the closed loops)
         lazy = c.manifest["ocp"].get("runtime_defaults", {}).get("lazy_tail_rows", 0)
         if lazy:
             c.set_option("lazy_tail_rows", 0)
-        ls = lockstep(problem, py, c, steps, progress)
+        ls = lockstep(problem, py, c, steps, progress, schedule=schedule)
         if lazy:
             c.set_option("lazy_tail_rows", 1)
-        loop_py = run_closed_loop(problem, py, steps=steps)
-        loop_c = run_closed_loop(problem, c, steps=steps)
+        loop_py = run_closed_loop(problem, py, steps=steps, schedule=schedule)
+        loop_c = run_closed_loop(problem, c, steps=steps, schedule=schedule)
     finally:
         c.close()
     n = min(len(loop_py.states), len(loop_c.states))
@@ -170,6 +199,7 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
         "cost_rel_diff": cost_rel, "feasible_c": loop_c.feasible, "feasible_python": loop_py.feasible,
         "first_failure_step_c": loop_c.first_failure_step, "first_failure_step_python": loop_py.first_failure_step,
         "tolerances": TOLERANCES, "seconds": time.perf_counter() - t0,
+        **({"parameter_schedule": schedule.describe()} if problem.n_p else {}),
     }
     failures = [k for k in ("max_u0_diff", "max_objective_rel_diff", "max_trajectory_diff", "max_state_diff_closed_loop", "cost_rel_diff")
                 if not result[k] <= TOLERANCES[k]]
@@ -202,7 +232,9 @@ def format_table(r: dict[str, Any]) -> str:
         ("closed loop J (C / Python)", f"{r['cost_c']:.6f} / {r['cost_python']:.6f}", ""),
         ("closed loop J rel. diff", f"{r['cost_rel_diff']:.3e}", f"{tol['cost_rel_diff']:.0e}"),
     ]
-    lines = [f"verify {r['build']}: {r['controller']} (horizon {r['horizon']}, tail {r['tail']}), {r['steps']} steps",
+    lines = [f"verify {r['build']}: {r['controller']} (horizon {r['horizon']}, tail {r['tail']}), {r['steps']} steps"
+             + ("" if "parameter_schedule" not in r else ", parameters "
+                + ", ".join(f"{e['name']}={e['value']:g}@{e['time']:g}" for e in r["parameter_schedule"])),
              f"{'check':<32}{'measured':>26}{'tolerance':>12}"]
     lines += [f"{a:<32}{b:>26}{c:>12}" for a, b, c in rows]
     lines.append("PASSED" if r["passed"] else f"FAILED: {', '.join(r['failed_checks'])}")

@@ -17,10 +17,11 @@ POLE_LENGTH = 0.8  # l [m]
 GRAVITY = 9.81  # g [m/s^2]
 
 
-def dynamics(x, u):
+def dynamics(x, u, pole_mass=POLE_MASS):
+    """xdot; ``pole_mass`` may be a symbol (examples/models/pendulum_mass.py makes it a parameter)."""
     _, th, _, om = x[0], x[1], x[2], x[3]
     F = u[0]
-    M, m, l, g = CART_MASS, POLE_MASS, POLE_LENGTH, GRAVITY
+    M, m, l, g = CART_MASS, pole_mass, POLE_LENGTH, GRAVITY
     mu2 = M + m - m * ca.cos(th) ** 2
     v_dot = (-l * m * ca.sin(th) * om**2 + F + g * m * ca.cos(th) * ca.sin(th)) / mu2
     om_dot = (-l * m * ca.cos(th) * ca.sin(th) * om**2 + F * ca.cos(th) + (M + m) * g * ca.sin(th)) / (l * mu2)

@@ -1,0 +1,249 @@
+"""Run-time parameters: in the problem, the data, the schedule, and the C controller.
+
+The cart-pole with a setpoint (examples/models/pendulum_setpoint.py) and a planar quadrotor
+with two parameters (an altitude setpoint and the mass, which moves the hover thrust u_ref):
+several inputs, a non-zero equilibrium that depends on p. Small sizes throughout.
+"""
+
+import json
+import math
+import pickle
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from nhcodegen.errors import NhError, ProblemError
+from nhcodegen.parameters import parse_schedule
+from nhcodegen.problem import Problem, load_problem
+
+SETPOINT = REPO / "examples" / "models" / "pendulum_setpoint.py"
+SEED = 11
+
+
+@pytest.fixture(scope="module")
+def setpoint():
+    return load_problem(str(SETPOINT))
+
+
+def quad_with_parameters() -> Problem:
+    """The planar quadrotor with an altitude setpoint z_ref and its mass as parameters."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("quad_model", REPO / "examples" / "models" / "planar_quadrotor.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    base = mod.problem()
+    g, arm, inertia = 9.81, 0.2, 0.01
+
+    def dynamics(x, u, p):
+        theta, vx, vz, omega = x[2], x[3], x[4], x[5]
+        thrust, mass = u[0] + u[1], p[1]
+        return ca.vertcat(vx, vz, omega, -thrust * ca.sin(theta) / mass, thrust * ca.cos(theta) / mass - g,
+                          arm * (u[1] - u[0]) / inertia)
+
+    fields = {f: getattr(base, f) for f in ("state_names", "input_names", "ts", "substeps", "Q", "R", "x_lb", "x_ub",
+                                             "u_lb", "u_ub", "x_init", "horizon", "short_horizon", "steps", "sample_halfwidth")}
+    return Problem(name="quad_params", dynamics=dynamics, parameters=("z_ref", "mass"), p_lb=[0.5, 0.4], p_ub=[1.5, 0.6],
+                   p_nominal=[1.0, 0.5], x_ref=lambda p: ca.vertcat(0, p[0], 0, 0, 0, 0),
+                   u_ref=lambda p: ca.vertcat(p[1] * g / 2, p[1] * g / 2), **fields)
+
+
+def test_parameters_travel_with_the_problem(setpoint):
+    quad = quad_with_parameters()
+    for p in (setpoint, quad):
+        again = Problem.from_description(json.loads(json.dumps(p.describe())))
+        assert again.digest() == p.digest()
+        assert pickle.loads(pickle.dumps(p)).digest() == p.digest()
+        assert again.parameters == p.parameters
+        np.testing.assert_array_equal(again.p_lb, p.p_lb)
+        pv = (p.p_lb + p.p_ub) / 2 + 0.1 * (p.p_ub - p.p_lb)
+        for a, b in zip(again.reference_at(pv), p.reference_at(pv)):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(quad.reference_at([1.2, 0.6])[1], [0.6 * 9.81 / 2] * 2)
+    np.testing.assert_allclose(setpoint.reference_at([0.5])[0], [0.5, 0, 0, 0])
+    # the parameters change the dynamics: a heavier quadrotor falls at full thrust where a light one climbs
+    x, u = np.zeros(6), np.full(2, 2.6)
+    step = quad.plant()
+    assert step(x, u, [1.0, 0.4])[4] > 0 > step(x, u, [1.0, 0.6])[4]
+    # a problem without parameters keeps its description (and so its digest) as before
+    pend = load_problem("pendulum")
+    assert "parameters" not in pend.describe() and "reference" not in pend.describe() and pend.n_p == 0
+    # the digest covers the parameter box
+    wider = Problem.from_description({**setpoint.describe(), "p_ub": [1.2]})
+    assert wider.digest() != setpoint.digest()
+
+
+@pytest.mark.parametrize("changes, fragment", [
+    (dict(p_lb=[1.0], p_ub=[-1.0]), "problem.p_lb: lower bound"),
+    (dict(p_nominal=[2.0]), "problem.p_nominal: p_ref = 2 lies outside"),
+    (dict(p_ub=[math.inf]), "must be finite"),
+    (dict(parameters=("p ref",)), "not a valid identifier"),
+    (dict(parameters=(), p_lb=None, p_ub=None, p_nominal=None, x_ref=None), "problem.dynamics"),
+    (dict(parameters=(), p_lb=None, p_ub=None, p_nominal=None), "problem.x_ref: a function of the parameters"),
+    (dict(x_ref=lambda p: ca.vertcat(p[0], 0)), "problem.x_ref: must give 4 values"),
+    (dict(dynamics=lambda x, u: ca.vertcat(x[2], x[3], u[0], u[0])), "problem.dynamics"),
+])
+def test_invalid_parameter_definitions(setpoint, changes, fragment):
+    fields = {f: getattr(setpoint, f) for f in ("name", "state_names", "input_names", "ts", "Q", "R", "x_lb", "x_ub",
+                                                 "u_lb", "u_ub", "x_init", "parameters", "p_lb", "p_ub", "p_nominal")}
+    fields.update(dynamics=setpoint.dynamics, x_ref=lambda p: ca.vertcat(p[0], 0, 0, 0))
+    fields.update(changes)
+    with pytest.raises(ProblemError) as exc:
+        Problem(**fields)
+    assert fragment in str(exc.value) and "\n" not in str(exc.value), exc.value
+
+
+def test_schedule_parser(setpoint):
+    s = parse_schedule("p_ref=0.5@3,p_ref=0.2@1", setpoint)
+    assert [s.at(t)[0] for t in (0.0, 0.98, 1.0, 2.99, 3.0, 10.0)] == [0.0, 0.0, 0.2, 0.2, 0.5, 0.5]
+    assert parse_schedule("p_ref=-0.25", setpoint).at(0.0)[0] == -0.25
+    assert parse_schedule(None, setpoint).at(5.0)[0] == 0.0  # nominal throughout
+    assert parse_schedule("p_ref = 1 @ 0.5", setpoint).at(0.5)[0] == 1.0  # box edges are inside
+    for text, fragment in (("p_ref=1.5@3", "outside its box [-1, 1]"), ("p_ref=nan", "not a finite number"),
+                           ("p_ref=inf@1", "not a finite number"), ("p_x=0.5", "has no parameter 'p_x'"),
+                           ("p_ref:0.5", "expected NAME=VALUE"), ("p_ref=abc", "'abc' is not a number"),
+                           ("p_ref=0.5@-1", "must be a finite number of seconds"), ("p_ref=0.5@soon", "not a number of seconds")):
+        with pytest.raises(NhError) as exc:
+            parse_schedule(text, setpoint)
+        assert fragment in str(exc.value) and "\n" not in str(exc.value), (text, exc.value)
+    with pytest.raises(NhError, match="has no run-time parameters"):
+        parse_schedule("p_ref=0.5", load_problem("pendulum"))
+
+
+def test_python_controller_parameters_validated_and_warm_start_kept(setpoint):
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.ocp import OCP, OCPSpec
+
+    mpc = PythonMPC(OCP(setpoint, OCPSpec("baseline", 12)))
+    u0, info = mpc(setpoint.x_init)
+    assert info.success
+    for bad in ([float("nan")], [1.01], [0.1, 0.2]):
+        with pytest.raises(ProblemError):
+            mpc.set_parameters(bad)
+    np.testing.assert_array_equal(mpc.params, [0.0])  # a refused vector changes nothing
+    w_before = mpc.w_opt.copy()
+    mpc.set_parameters([0.5])
+    assert mpc.w_opt is not None and np.array_equal(mpc.w_opt, w_before)  # the warm start survives
+    _, info = mpc(setpoint.x_init)
+    assert info.success
+
+
+def test_dataset_samples_parameters_over_their_box(tmp_path):
+    """datagen draws p with every fresh state and keeps it along a chain; each stored optimum is
+    the optimum at its own p; the training features are (x_M, p)."""
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.dataset import DataSpec, generate, load_dataset
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.train import features_labels
+
+    quad = quad_with_parameters()
+    print(f"seed {SEED}")
+    generate(DataSpec(quad, 4, 6, 0.05, 40, 10, SEED, fresh_prob=0.5), tmp_path / "q.npz", workers=1, progress=False)
+    data = load_dataset(tmp_path / "q.npz")
+    P = data.parameters("train")
+    X, U = data.split("train")
+    assert P.shape == (len(X), 2)
+    assert ((P >= quad.p_lb) & (P <= quad.p_ub)).all() and np.ptp(P[:, 0]) > 0.3 and np.ptp(P[:, 1]) > 0.05
+    fresh = data.arrays["train_fresh"]
+    chain_p = [P[i] for i in range(1, len(P)) if not fresh[i]]
+    assert chain_p and all(np.array_equal(P[i], P[i - 1]) for i in range(1, len(P)) if not fresh[i])
+    assert data.problem().digest() == quad.digest()
+    i = int(np.argmax(np.abs(P[:, 0] - 1.0)))  # the sample farthest from the nominal setpoint
+    mpc = PythonMPC(OCP(quad, OCPSpec("phi_gamma", 4, 6, 0.05)))
+    sol, info = mpc.solve(X[i, 0], None, P[i])
+    assert info.success
+    np.testing.assert_allclose(mpc.ocp.states(np.asarray(sol["x"]).reshape(-1)), X[i], atol=1e-5)
+    sol_nominal, _ = mpc.solve(X[i, 0], None, quad.p_nominal)
+    assert np.abs(mpc.ocp.states(np.asarray(sol_nominal["x"]).reshape(-1)) - X[i]).max() > 1e-3  # p mattered
+    x, y = features_labels(quad, data, "state", "train")
+    np.testing.assert_array_equal(x, np.hstack([X[:, 4], P]))
+    assert y.shape == (len(X), 6 * 6)
+
+
+@pytest.fixture(scope="module")
+def quad_nh(tmp_path_factory):
+    """datagen -> train -> C build of the nh controller for the two-parameter quadrotor (small)."""
+    from nhcodegen.build import build
+    from nhcodegen.codegen import BuildSettings
+    from nhcodegen.dataset import DataSpec, generate
+    from nhcodegen.train import TrainSpec, train
+
+    work = tmp_path_factory.mktemp("quadp")
+    quad = quad_with_parameters()
+    print(f"seed {SEED}")
+    generate(DataSpec(quad, 6, 14, 0.1, 120, 30, SEED), work / "q.npz", workers=2, progress=False)
+    report = train(work / "q.npz", TrainSpec("state", epochs=60, hidden=(16, 16)), seeds=1, keep=1,
+                   out_dir=work / "models", workers=1, progress=False)
+    build(BuildSettings("nh", 6, 14, quad, report["best"]), work / "nh")
+    return quad, work, report
+
+
+def test_c_set_parameters_validated_and_mid_run_change_equals_python(quad_nh):
+    """NAME_set_parameters refuses NaN/Inf/outside with a status and keeps the parameters; a change
+    in the middle of a warm-started run gives the same solves in C and Python (verify's lockstep)."""
+    from nhcodegen.bind import CController
+    from nhcodegen.network import load_network
+    from nhcodegen.verify import verify
+
+    quad, work, report = quad_nh
+    net = load_network(report["best"])
+    assert net.n_in == 6 + 2 and net.metadata["parameters"] == ["z_ref", "mass"]
+    assert "over_parameters" in report["seeds"][0] and len(report["seeds"][0]["over_parameters"]["mass"]) == 4
+    header = (work / "nh" / "nhmpc.h").read_text()
+    assert "#define NHMPC_NP 2" in header and '{ "z_ref", "mass" }' in header
+    assert "#define NHMPC_P_LB { 0.5, 0.4 }" in header and "#define NHMPC_P_NOMINAL { 1.0, 0.5 }" in header
+    with CController(work / "nh") as c:
+        assert c.n_p == 2
+        np.testing.assert_array_equal(c.parameters(), [1.0, 0.5])
+        for bad in ([float("nan"), 0.5], [1.0, float("inf")], [1.6, 0.5], [1.0, 0.39]):
+            assert c.set_parameters_status(bad) == 26, bad  # NHMPC_INVALID_PARAMETER
+            np.testing.assert_array_equal(c.parameters(), [1.0, 0.5])
+        with pytest.raises(ProblemError, match="mass = 0.39 lies outside its box"):
+            c.set_parameters([1.0, 0.39])
+        assert c.set_parameters_status([1.5, 0.6]) == 0
+        np.testing.assert_array_equal(c.parameters(), [1.5, 0.6])
+    r = verify(work / "nh", steps=40, param="z_ref=1.4@0.5,mass=0.58@1")
+    assert [e["name"] for e in r["parameter_schedule"]] == ["z_ref", "mass"]
+    assert r["passed"], r["failed_checks"]
+    assert r["solved_fraction"] == 1.0 and r["max_u0_diff"] < 1e-6
+    # verify's own default schedule also changes the parameters half way
+    r = verify(work / "nh", steps=30)
+    assert r["parameter_schedule"] and r["parameter_schedule"][0]["time"] == pytest.approx(15 * quad.ts) and r["passed"]
+
+
+def test_closed_loop_follows_the_schedule_on_both_backends(quad_nh):
+    """The altitude setpoint steps from 1.0 to 1.4 m: both backends move the quadrotor up, and the
+    cost is taken against the reference in force."""
+    from nhcodegen.bind import CController
+    from nhcodegen.controllers import make_python_controller
+    from nhcodegen.simulate import run_closed_loop
+
+    quad, work, report = quad_nh
+    schedule = parse_schedule("z_ref=1.4@2", quad)
+    py, _ = make_python_controller(quad, "nh", 6, 14, report["best"], warm_start="primal-dual")
+    loop_py = run_closed_loop(quad, py, steps=80, schedule=schedule)
+    with CController(work / "nh") as c:
+        loop_c = run_closed_loop(quad, c, steps=80, schedule=schedule)
+    assert loop_py.feasible and loop_c.feasible
+    assert abs(loop_c.cost - loop_py.cost) <= 1e-4 * loop_py.cost
+    assert loop_py.parameters[0, 0] == 1.0 and loop_py.parameters[-1, 0] == 1.4
+    i = int(round(2 / quad.ts))
+    assert loop_py.states[i - 1, 1] < 1.2 and loop_py.states[-1, 1] > 1.25  # it climbs towards the new setpoint
+
+
+def test_cli_param_on_simulate_and_robustness(setpoint, tmp_path):
+    proc = run_cli("simulate", "--problem", SETPOINT, "--controller", "baseline", "--horizon", 12, "--steps", 20,
+                   "--param", "p_ref=0.3@0.1", "--json", check=True)
+    s = json.loads(proc.stdout)
+    assert s["final_parameters"] == {"p_ref": 0.3} and s["parameter_schedule"] == [{"time": 0.1, "name": "p_ref", "value": 0.3}]
+    from nhcodegen.robustness import initial_parameters, initial_states
+
+    p0 = initial_parameters(setpoint, 50, 0)
+    assert p0.shape == (50, 1) and (np.abs(p0) <= 1).all() and np.ptp(p0) > 1.0
+    np.testing.assert_array_equal(initial_states(setpoint, 5, 0), initial_states(load_problem("pendulum"), 5, 0))
+    out = json.loads(run_cli("robustness", "--problem", SETPOINT, "--controllers", "short", "--backend", "python",
+                             "--starts", 2, "--steps", 5, "--workers", 1, "-o", tmp_path / "rob", "--json", check=True).stdout)
+    assert out["parameters"] == "drawn per start from the box"
+    assert [r["p0"] for r in out["runs"]["short (8, 0) [python]"]] == p0[:2].tolist()
