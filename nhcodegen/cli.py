@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=25000, help="training samples")
     p.add_argument("--val", type=int, default=5000, help="validation samples")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same file)")
+    p.add_argument("--fresh-prob", type=float, default=0.1,
+                   help="probability of a fresh draw after each solve (else the chain continues from x_1): lower "
+                        "gives longer chains, more samples near the regulated points")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", required=True, help="output .npz file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -358,7 +361,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
 
     limits.check("horizon", horizon)  # the problem's defaults too
     limits.check("tail", tail)
-    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed)
+    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)

@@ -55,7 +55,7 @@ class DataSpec:
             raise NhError(f"samples {self.samples} val {self.val}: need at least one training sample and val >= 0",
                           args_named=("samples", "val"))
         if not 0.0 <= self.fresh_prob <= 1.0:
-            raise NhError(f"fresh probability {self.fresh_prob}: must be in [0, 1]")
+            raise NhError(f"fresh_prob {self.fresh_prob}: must be in [0, 1]", args_named=("fresh_prob",))
         half_width = (problem.x_ub - problem.x_lb) / 2
         if not np.isfinite(self.gamma) or self.gamma < 0 or (self.gamma >= half_width).any():
             i = int(np.argmin(half_width))

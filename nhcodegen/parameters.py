@@ -85,3 +85,14 @@ def parse_schedule(text: str | None, problem: Problem) -> Schedule:
             raise NhError(f"--param {entry.strip()}: time {time!r} is not a number of seconds") from None
         steps.append((t, name, v))
     return Schedule(problem, tuple(steps))
+
+
+def default_schedule(problem, steps: int):
+    """Every parameter steps at half of the run, from its nominal value to halfway towards the
+    farther bound of its box (pendulum_setpoint: p_ref 0 -> 0.5 m at 3 s): verify compares a
+    change of parameters in a warm-started run, and training ranks its seeds by it."""
+    if not problem.n_p:
+        return Schedule(problem)
+    t = (steps // 2) * problem.ts
+    far = np.where(problem.p_ub - problem.p_nominal >= problem.p_nominal - problem.p_lb, problem.p_ub, problem.p_lb)
+    return Schedule(problem, tuple((t, n, float(v)) for n, v in zip(problem.parameters, (problem.p_nominal + far) / 2)))

@@ -194,7 +194,11 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
         controller = ImitationController(problem, net)
     else:
         controller = PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), net))
-    s = run_closed_loop(problem, controller).summary()
+    # with parameters: a change of them half way (the setpoint step of pendulum_setpoint), so the
+    # ranking sees the network away from the nominal parameters
+    from .parameters import default_schedule
+
+    s = run_closed_loop(problem, controller, schedule=default_schedule(problem, problem.steps)).summary()
     return {k: s[k] for k in ("feasible", "steps_taken", "first_failure_step", "cost", "max_input_violation", "max_state_violation", "final_state_norm")}
 
 

@@ -85,18 +85,6 @@ class Lockstep:
     solved_both: np.ndarray  # both sides returned a successful solve at this step
 
 
-def default_schedule(problem, steps: int):
-    """Every parameter steps at half of the run, from its nominal value to halfway towards the
-    farther bound of its box: verify compares a change of parameters in a warm-started run."""
-    from .parameters import Schedule
-
-    if not problem.n_p:
-        return Schedule(problem)
-    t = (steps // 2) * problem.ts
-    far = np.where(problem.p_ub - problem.p_nominal >= problem.p_nominal - problem.p_lb, problem.p_ub, problem.p_lb)
-    return Schedule(problem, tuple((t, n, float(v)) for n, v in zip(problem.parameters, (problem.p_nominal + far) / 2)))
-
-
 def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_first_on_odd: bool = True,
              schedule=None) -> Lockstep:
     """Drive both controllers through the Python closed loop's states, interleaving them
@@ -161,7 +149,7 @@ def verify(build_dir: str | Path, steps: int | None = None, progress: bool = Fal
            param: str | None = None) -> dict[str, Any]:
     """Lockstep and closed-loop comparison; ``problem`` (optional) must be the build's; ``param``:
     the parameter schedule (``NAME=VALUE[@TIME],...``; default :func:`default_schedule`)."""
-    from .parameters import parse_schedule
+    from .parameters import default_schedule, parse_schedule
 
     build_dir = Path(build_dir)
     c = CController(build_dir)
