@@ -12,6 +12,8 @@ from conftest import REPO, run_cli
 from nhcodegen.errors import NhError
 
 SHIPPED = REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz"
+SETPOINT = str(REPO / "examples" / "models" / "pendulum_setpoint.py")
+SETPOINT_NET = str(REPO / "nhcodegen" / "data" / "pendulum_setpoint_state_8_22.npz")
 
 
 def _files(tmp_path):
@@ -117,6 +119,18 @@ CASES = [
     ("train --batch-size 0", ["train", "--data", "{t}/data.npz", "--batch-size", "0", "-o", "{t}/m5"], "--batch-size 0", "{t}/m5"),
     ("bench --steps 1e7", ["bench", "--steps", "10000000", "-o", "{t}/bench"], "NHCODEGEN_MAX_STEPS", "{t}/bench"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
+    # run-time parameters
+    ("--param outside its box", ["simulate", "--problem", SETPOINT, "--param", "p_ref=1.5@3"], "outside its box [-1, 1]", None),
+    ("--param NaN", ["simulate", "--problem", SETPOINT, "--param", "p_ref=nan@1"], "not a finite number", None),
+    ("--param unknown name", ["simulate", "--problem", SETPOINT, "--param", "p_ref=0.2@1,p_x=0.5"], "has no parameter 'p_x'", None),
+    ("--param malformed", ["simulate", "--problem", SETPOINT, "--param", "p_ref:0.5"], "expected NAME=VALUE", None),
+    ("--param without parameters", ["simulate", "--param", "p_ref=0.5"], "has no run-time parameters", None),
+    ("robustness --param outside its box", ["robustness", "--problem", SETPOINT, "--param", "p_ref=2", "-o", "{t}/rob5"],
+     "outside its box", "{t}/rob5"),
+    ("network without parameters, problem with", ["simulate", "--problem", SETPOINT, "--controller", "nh", "--model", str(SHIPPED)],
+     "was trained without parameters, problem 'pendulum_setpoint' has p_ref", None),
+    ("network with parameters, problem without", ["build", "--problem", "pendulum", "--model", SETPOINT_NET, "-o", "{t}/out10"],
+     "was trained with parameters p_ref, problem 'pendulum' has none", "{t}/out10"),
 ]
 
 
