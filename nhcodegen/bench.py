@@ -32,8 +32,9 @@ PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
 
 
 def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, dict[str, Any]]:
-    """Closed loops stepped round-robin (rotating who goes first); per-step times kept."""
-    plant = problem.step_function()
+    """Closed loops stepped round-robin (rotating who goes first); per-step times kept
+    (at the nominal parameters of a problem with run-time parameters)."""
+    plant = problem.plant()
     names = list(controllers)
     state = {n: problem.x_init.copy() for n in names}
     times = {n: [] for n in names}
@@ -58,7 +59,7 @@ def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, d
                 alive[n] = False
                 continue
             cost[n] += problem.stage_cost(x, u)
-            state[n] = np.asarray(plant(x, u)).reshape(-1)
+            state[n] = plant(x, u)
     return {n: {"ms": np.array(times[n]), "fn_ms": np.array(fn_times[n]), "iterations": int(np.sum(iters[n])),
                 "iters": np.array(iters[n]), "cost": cost[n], "feasible": alive[n], "steps": len(times[n])} for n in names}
 

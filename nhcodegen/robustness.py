@@ -231,7 +231,7 @@ def backend_agreement(specs: dict[str, ControllerSpec], table: dict[str, Any]) -
 def format_table(r: dict[str, Any]) -> str:
     causes = "".join(f"{CAUSE_LABEL[c]:>7}" for c in CAUSES)
     lines = [f"{r['problem']}: {r['starts']} random initial states (seed {r['seed']}), {r['steps']} steps each, "
-             f"{r['workers']} worker(s)",
+             f"{r['workers']} worker(s)" + (f"; parameters {r['parameters']}" if r.get("parameters") else ""),
              f"{'controller':<28}{'feasible':>9}{'stabilised':>11}{'median J':>10}  failed solves by cause:{causes}"
              f"{'max ms':>8}{'fail ms':>8}{'it ok':>6}  bounds held"]
     for name, t in r["table"].items():
