@@ -151,6 +151,9 @@ def build(settings: codegen.BuildSettings, out_dir: str | Path, *, force: bool =
     out_dir = Path(out_dir).absolute()  # CMake runs in other directories: no relative paths
     check_output_path(out_dir)
     ocp, network = resolve(settings)
+    if settings.solver != "ipopt" and ocp.problem.n_p:
+        raise NhError(f"solver {settings.solver}: the pure-C controller has no run-time parameters yet "
+                      f"({', '.join(ocp.problem.parameters)}); build this problem with --solver ipopt", args_named=("solver",))
     digest = codegen.input_hash(ocp, settings, network)
     if settings.target in targets.BARE_METAL:  # the firmware project is part of what is built
         from .cortexm import firmware_digest

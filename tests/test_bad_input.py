@@ -121,6 +121,8 @@ CASES = [
     ("bench --time-limit 0", ["bench", "--time-limit", "0", "-o", "{t}/tl"], "--time-limit 0.0: must be a positive", "{t}/tl"),
     ("bench --time-limit nan", ["bench", "--time-limit", "nan", "-o", "{t}/tl2"], "--time-limit nan", "{t}/tl2"),
     ("bench --starts 1e7", ["bench", "--time-limit", "0.01", "--starts", "10000000", "-o", "{t}/tl3"], "NHCODEGEN_MAX_STARTS", "{t}/tl3"),
+    ("rti with parameters", ["build", "--solver", "rti", "--problem", SETPOINT,
+                             "-o", "{t}/rtip"], "--solver rti: the pure-C controller has no run-time parameters", "{t}/rtip"),
     ("missing IPOPT", ["build", "--controller", "short", "-o", "{t}/out7"], "IPOPT headers not found", "{t}/out7"),
     # run-time parameters
     ("--param outside its box", ["simulate", "--problem", SETPOINT, "--param", "p_ref=1.5@3"], "outside its box [-1, 1]", None),
