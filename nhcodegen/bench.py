@@ -121,6 +121,13 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     nh_dir, base_dir = out_dir / f"{problem.name}_nh_{M}_{N - M}", out_dir / f"{problem.name}_baseline_{N}"
     build(nh_settings, nh_dir)
     build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
+    # the pure-C SQP / RTI controllers of the same problems (nhcodegen/sqp.py)
+    sqp_dirs = {f"{kind}_{solver}": out_dir / f"{problem.name}_{kind}_{solver}"
+                for kind in ("nh", "baseline") for solver in ("rti", "sqp")}
+    for key, d in sqp_dirs.items():
+        kind, solver = key.split("_")
+        build(BuildSettings(kind, M if kind == "nh" else N, N - M if kind == "nh" else 0, problem_ref,
+                            model if kind == "nh" else None, solver=solver), d)
 
     say(f"closed loops, interleaved in pairs ({steps} steps)")
     # name -> (build, options on top of the controller's runtime defaults). "primal": the
@@ -136,6 +143,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         "c_nh_tol6": (nh_dir, {"tol": 1e-6}),
         # the tail-bound rows in every solve (lazy_tail_rows 0: before the lazy tail bounds)
         "c_nh_rows": (nh_dir, {"lazy_tail_rows": 0}),
+        **{f"c_{key}": (d, {}) for key, d in sqp_dirs.items()},
     }
     # Each comparison runs as its own interleaved pair: a pair shares the machine's noise, and
     # no third controller evicts the pair's code and data from the caches between its steps (in
@@ -143,7 +151,9 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     # A controller's figures come from the first pair it is in.
     pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_mumps_primal", "c_nh"),  # the targets; before/after
              ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
-             ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6"), ("c_nh_rows", "c_nh")]
+             ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6"), ("c_nh_rows", "c_nh"),
+             # the SQP / RTI controllers: against IPOPT, and RTI nh against RTI baseline
+             ("c_nh", "c_nh_rti"), ("c_nh", "c_nh_sqp"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp")]
     controllers: dict[str, Any] = {}
     result["closed_loops"], result["ratios"] = {}, {}
     try:
