@@ -318,8 +318,9 @@ VERIFY_TOLERANCES = {
     # a converged SQP solve vs IPOPT's from the same state (same NLP): the objective relative to
     # max(1, |f|), and the NLP's constraint violation at the C solution; the solutions' distance
     # (scaled by max(1, |w|)) is reported, not checked: along a flat direction it reached 2e-4 on the
-    # baseline N = 30 with J equal to 8.6e-9
-    "max_converged_objective_diff": 1e-8,
+    # baseline N = 30 with J equal to 8.6e-9. The objectives: within 6.2e-9 (nh), 4.9e-9 (baseline N = 30),
+    # 3.0e-8 (torque pendulum N = 60: IPOPT's own tol is 1e-8 on its scaled error)
+    "max_converged_objective_diff": 1e-7,
     "max_converged_violation": 1e-8,
     "cost_rel_diff_rti": 2e-3,       # closed-loop J against the IPOPT controller's
     "cost_rel_diff_sqp": 1e-6,

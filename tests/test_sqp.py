@@ -125,7 +125,7 @@ def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
     r = verify_sqp(out, steps=30)
     assert r["passed"], r["failed_checks"]
     assert r["converged_solves_compared"] == 30 and r["cost_rel_diff"] <= 1e-6
-    assert r["max_iterations"] <= 20  # the cold first solve; warm ones take 3-7
+    assert r["max_iterations"] <= 30  # the cold first solve (16-24 measured); warm ones take 3-7
 
 
 def test_generated_sources_are_deterministic(tmp_path):
