@@ -141,3 +141,18 @@ def test_generated_sources_are_deterministic(tmp_path):
         man = build_mod.generate_sources(ocp, net, settings, tmp_path / d, digest)
         texts.append({f: (tmp_path / d / f).read_bytes() for f in man["files"]})
     assert texts[0] == texts[1] and "det.c" in texts[0]
+
+
+def test_static_workspace_build_needs_only_libm_and_string_functions(nh_rti, tmp_path):
+    """With NHMPC_STATIC_WORKSPACE and the runtime's clock replaced, the objects reference no heap,
+    no stdio and no clock: what a bare-metal newlib target provides (-std=c99 -pedantic -Werror)."""
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-c"]
+    undefined = set()
+    for src, extra in (("nhmpc.c", ["-DNHMPC_STATIC_WORKSPACE"]), ("nhmpc_functions.c", []),
+                       ("nhmpc_runtime.c", ["-DNHMPC_WALL_CLOCK=0.0"]), ("nhmpc_qp_riccati.c", [])):
+        obj = tmp_path / (src + ".o")
+        subprocess.run(["cc", *flags, *extra, "-I", str(nh_rti), str(nh_rti / src), "-o", str(obj)], check=True)
+        nm = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
+        undefined |= {line.split()[-1] for line in nm.splitlines() if line.split()[:1] == ["U"]}
+    external = {u for u in undefined if not u.startswith("nhmpc_")}
+    assert external <= {"memcpy", "memset", "strcmp", "sqrt", "sin", "cos", "sincos", "tanh", "fabs"}, external
