@@ -195,6 +195,10 @@ def run_under_qemu(build_dir: str | Path, args: list[str] | tuple = (), *, progr
     exe = Path(build_dir) / program
     if not exe.is_file():
         raise NhError(f"{exe}: not found; build it with nhcodegen build --target aarch64-linux-gnu")
+    if elf_machine(exe) == EM_ARM:  # a cortex-m7 firmware image: qemu-system-arm, its own closed loop (no args)
+        from . import cortexm
+
+        return cortexm.run(exe, timeout=timeout)
     if elf_machine(exe) != EM_AARCH64:
         raise NhError(f"{exe}: not an AArch64 program; build it with nhcodegen build --target aarch64-linux-gnu")
     reason = missing("aarch64-linux-gnu", need_qemu=True)

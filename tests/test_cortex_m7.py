@@ -171,6 +171,8 @@ def test_rti_closed_loop_on_target_equals_native(rti):
 def test_rti_instruction_counts_identical_across_runs(rti):
     first, second = rti["runs"]
     assert first["counts"] == second["counts"]
+    # the generic entry point (python -m nhcodegen.targets run DIR) runs the image alike
+    assert cortexm.parse(targets.run_under_qemu(rti["m7"], timeout=300))["counts"] == first["counts"]
     assert first["summary"]["final_state"] == second["summary"]["final_state"]
     stats = cortexm.count_stats(first["counts"])
     assert all(c % cortexm.INSTRUCTIONS_PER_TICK == 0 and c > 0 for c in first["counts"])
