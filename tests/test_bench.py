@@ -19,7 +19,8 @@ def test_bench_json_is_well_formed(tmp_path):
         assert 0 < f["function_share"] < 1 and f["functions_ms"]["median"] > 0, name
     assert set(r["closed_loops"]) == {"c_nh", "c_nh_primal", "c_nh_mumps", "c_nh_mumps_primal", "c_baseline",
                                       "c_baseline_primal", "c_baseline_mumps", "python_baseline", "c_nh_tol6",
-                                      "python_baseline_tol6", "c_nh_rows"}
+                                      "python_baseline_tol6", "c_nh_rows", "c_nh_rti", "c_nh_sqp", "c_baseline_rti",
+                                      "c_baseline_sqp"}
     for name, c in r["closed_loops"].items():
         s = c["solve_ms"]
         assert c["steps"] == 15 and 0 < s["median"] <= s["p95"] <= s["p99"] <= s["max"], name
@@ -29,7 +30,8 @@ def test_bench_json_is_well_formed(tmp_path):
     # the same controller whatever the warm start and linear solver: the closed loops agree
     for a, b in (("c_nh", "c_nh_primal"), ("c_nh", "c_nh_mumps"), ("c_nh_primal", "c_nh_mumps_primal"),
                  ("c_baseline", "c_baseline_primal"), ("c_baseline", "c_baseline_mumps"), ("c_baseline_primal", "python_baseline"),
-                 ("c_nh", "c_nh_tol6"), ("python_baseline", "python_baseline_tol6"), ("c_nh", "c_nh_rows")):
+                 ("c_nh", "c_nh_tol6"), ("python_baseline", "python_baseline_tol6"), ("c_nh", "c_nh_rows"),
+                 ("c_nh", "c_nh_sqp"), ("c_baseline", "c_baseline_sqp")):  # SQP to convergence: the same optimum
         assert abs(loops[a]["cost"] - loops[b]["cost"]) < 1e-6 * loops[b]["cost"], (a, b)
     # the dual warm start takes fewer IPOPT iterations than the primal one
     assert loops["c_nh"]["iterations"] < loops["c_nh_primal"]["iterations"]
