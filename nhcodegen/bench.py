@@ -9,6 +9,8 @@ the paper's sizes and labelled as projections (``--full`` runs the paper sizes).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import os
 import tempfile
@@ -316,7 +318,12 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     rng = np.random.default_rng(seed)
     wall, cpu, gap, statuses = np.empty(starts), np.empty(starts), np.empty(starts), {}
     report_every = max(1, starts // 20)
-    with CController(build_dir) as c:
+    # Python's cyclic collector would add its pauses to the CPU time measured around a solve
+    gc.collect()
+    gc.disable()
+    with contextlib.ExitStack() as stack:
+        stack.callback(gc.enable)
+        c = stack.enter_context(CController(build_dir))
         if c.set_option(f"max_{clock}_time", time_limit) != 0:
             raise NhError(f"time_limit {time_limit}: the controller refused it", args_named=("time_limit",))
         for i in range(starts):
