@@ -7,10 +7,12 @@ keeps the previous good one). An unchanged input hash skips the work.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -105,11 +107,42 @@ def _check_tools(target: str = "native", solver: str = "ipopt") -> list[str]:
     return [] if include == Path("/usr/include/coin") else [f"-DNHMPC_IPOPT_INCLUDE_DIR={include}"]
 
 
+def _group_gone(pgid: int, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except (ProcessLookupError, PermissionError):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """Stop a command and everything it started (make's compilers) and wait until they are gone:
+    only then may the tree they write into be removed. SIGTERM first, so that the compilers
+    delete their own temporary files; SIGKILL for what is still there after 5 s."""
+    for sig, grace in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, sig)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=grace)
+        if proc.poll() is not None and _group_gone(proc.pid, grace):
+            return
+
+
 def _run(cmd: list[str], cwd: Path, log: Path) -> None:
     with open(log, "a") as fh:
         fh.write("$ " + " ".join(cmd) + "\n")
         fh.flush()
-        proc = subprocess.run(cmd, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT)
+        # its own process group, so that an interrupted build stops the compilers make started
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            proc.wait()
+        except BaseException:
+            _stop_group(proc)
+            raise
     if proc.returncode != 0:
         tail = log.read_text().strip().splitlines()[-12:]
         errors = [line for line in tail if "error" in line.lower()] or tail[-3:]
