@@ -471,3 +471,17 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, do
 double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0.0 : s->tnlp->callback_seconds; }
 
 }  // extern "C"
+
+#ifndef NHMPC_KEEP_IPOPT_TIMERS
+// IPOPT 3.11 reads the process's CPU and system time (a getrusage system call each) at the
+// start and end of every timed task, some twenty times an iteration, for its timing
+// statistics and its own max_cpu_time; the adapter enforces the time limits itself and never
+// sets IPOPT's. IPOPT calls these through its PLT, so a program that links this adapter
+// supplies them in IPOPT's place: same iterates, about 14 % less time per solve (docs/
+// performance.md). IPOPT's statistics then report zero CPU time; compile with
+// -DNHMPC_KEEP_IPOPT_TIMERS to keep IPOPT's own.
+namespace Ipopt {
+Number CpuTime() { return 0.0; }
+Number SysTime() { return 0.0; }
+}  // namespace Ipopt
+#endif

@@ -1,6 +1,7 @@
 """`nhcodegen build --name NAME`: every generated symbol, macro, file and target carries NAME."""
 
 import json
+import os
 import re
 import subprocess
 
@@ -72,3 +73,14 @@ def test_named_build_loads_in_python_and_verifies(named_build, short_build):
         assert named.set_option("max_iter", 50) == 0 and named.set_option("no_such_option", 1) != 0
     proc = run_cli("verify", named_build, "--steps", 40)
     assert proc.returncode == 0, proc.stdout[-800:] + proc.stderr
+
+
+def test_ipopt_reads_its_cpu_time_from_the_controller(named_build):
+    """IPOPT 3.11's timers (a getrusage pair per timed task) are replaced by the adapter's: the
+    dynamic linker binds IPOPT's calls to the program's definitions, not IPOPT's own."""
+    env = {**os.environ, "LD_DEBUG": "bindings"}
+    proc = subprocess.run([str(named_build / "main_swing"), "2"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-400:]
+    for symbol in ("_ZN5Ipopt7CpuTimeEv", "_ZN5Ipopt7SysTimeEv"):
+        bound = [line for line in proc.stderr.splitlines() if f"`{symbol}'" in line and "libipopt" in line.split(" to ")[0]]
+        assert bound and all("main_swing" in line.split(" to ")[1] for line in bound), (symbol, bound)
