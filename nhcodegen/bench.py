@@ -13,6 +13,7 @@ import contextlib
 import gc
 import json
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -300,8 +301,11 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     each limited to ``time_limit`` seconds of wall-clock (``clock="wall"``: max_wall_time) or
     CPU time (``"cpu"``: max_cpu_time, which another process cannot advance, so a loaded machine
     shows what a quiet one would). Per solve the return time, its thread CPU time (wall minus CPU:
-    time the process was not running) and the longest stretch between two time checks
-    (``time_check_gap``); under max_wall_time, return <= time_limit + 2 gaps."""
+    time the process was not running), the longest stretch between two time checks
+    (``time_check_gap``; under max_wall_time, return <= time_limit + 2 gaps) and whether the
+    thread was switched out during it. After each solve a fixed unit of work (about 0.2 ms) is
+    timed the same way: on a virtual machine the host can hold the thread without a context
+    switch the guest sees, and that unit shows how long (the "machine stall" figures)."""
     if clock not in ("wall", "cpu"):
         raise NhError(f"clock {clock!r}: choose wall or cpu", args_named=("clock",))
     if not (time_limit > 0 and np.isfinite(time_limit)):
@@ -317,6 +321,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     build(BuildSettings(controller, horizon, tail, problem_ref, model if tail else None), build_dir)
     rng = np.random.default_rng(seed)
     wall, cpu, gap, statuses = np.empty(starts), np.empty(starts), np.empty(starts), {}
+    switched, probe = np.zeros(starts, dtype=bool), np.empty(starts)
     report_every = max(1, starts // 20)
     # Python's cyclic collector would add its pauses to the CPU time measured around a solve
     gc.collect()
@@ -330,10 +335,15 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             if i % 50 == 0:
                 c.reset()
             x = rng.uniform(problem.x_lb, problem.x_ub)
+            switches = _context_switches()
             t_cpu = time.thread_time()
             _, info = c(x)
             cpu[i] = time.thread_time() - t_cpu
             wall[i], gap[i] = info.solve_time, c.time_check_gap()
+            t_probe = time.thread_time()
+            sum(range(PROBE_LENGTH))
+            probe[i] = time.thread_time() - t_probe
+            switched[i] = _context_switches() != switches
             statuses[info.status] = statuses.get(info.status, 0) + 1
             if progress and (i + 1) % report_every == 0:
                 print(f"bench: time limit {i + 1}/{starts}", flush=True)
@@ -348,7 +358,37 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             "preempted_at_worst_ms": float((wall[worst] - cpu[worst]) * 1e3),
             "worst_cpu_overrun_ms": float((cpu - time_limit).max() * 1e3),
             "gap_ms": {"median": float(np.median(gap) * 1e3), "p99_9": float(np.percentile(gap, 99.9) * 1e3), "max": float(gap.max() * 1e3)},
-            "past_limit": int((late > 0).sum()), "within_bound": int((wall <= time_limit + 2 * gap + 1e-9).sum())}
+            "past_limit": int((late > 0).sum()), "within_bound": int((wall <= time_limit + 2 * gap + 1e-9).sum()),
+            "switched_out": int(switched.sum()), "unswitched": _unswitched(late[~switched], gap[~switched]),
+            "machine_stall": _stalls(probe[~switched])}
+
+
+PROBE_LENGTH = 20000  # sum(range(n)) runs in C: a fixed unit of work of about 0.2 ms
+
+
+def _context_switches() -> int:
+    usage = resource.getrusage(resource.RUSAGE_THREAD)
+    return usage.ru_nvcsw + usage.ru_nivcsw
+
+
+def _unswitched(late: np.ndarray, gap: np.ndarray) -> dict[str, Any]:
+    """The solves that kept the processor, as far as the guest's scheduler knows."""
+    if late.size == 0:
+        return {"solves": 0}
+    worst = int(np.argmax(late))
+    return {"solves": int(late.size), "worst_overrun_ms": float(late[worst] * 1e3), "gap_at_worst_ms": float(gap[worst] * 1e3),
+            "overrun_p99_9_ms": float(np.percentile(late, 99.9) * 1e3),
+            "gap_p99_9_ms": float(np.percentile(gap, 99.9) * 1e3), "gap_max_ms": float(gap.max() * 1e3)}
+
+
+def _stalls(probe: np.ndarray) -> dict[str, Any]:
+    """How much longer than its fastest run the fixed unit of work took, without a context switch."""
+    if probe.size == 0:
+        return {"units": 0}
+    excess = probe - probe.min()
+    return {"units": int(probe.size), "unit_min_us": float(probe.min() * 1e6), "excess_max_ms": float(excess.max() * 1e3),
+            "excess_p99_9_ms": float(np.percentile(excess, 99.9) * 1e3), "over_1ms": int((excess > 1e-3).sum()),
+            "seconds": float(probe.sum())}
 
 
 def format_time_limit(r: dict[str, Any]) -> str:
@@ -364,4 +404,23 @@ def format_time_limit(r: dict[str, Any]) -> str:
         f"time-check gap: median {r['gap_ms']['median']:.3f} ms, p99.9 {r['gap_ms']['p99_9']:.3f} ms, max {r['gap_ms']['max']:.3f} ms",
         f"past the limit: {r['past_limit']}; within limit + 2 gaps: {r['within_bound']} of {r['starts']}"
         + (" (the bound of max_wall_time)" if r["clock"] == "cpu" else ""),
+        _format_unswitched(r),
+        _format_stalls(r["machine_stall"]),
     ])
+
+
+def _format_unswitched(r: dict[str, Any]) -> str:
+    u = r["unswitched"]
+    if not u["solves"]:
+        return f"every solve was switched out at least once ({r['switched_out']})"
+    return (f"{r['switched_out']} solves switched out by the scheduler; the other {u['solves']}: worst overrun "
+            f"{u['worst_overrun_ms']:.2f} ms (its gap {u['gap_at_worst_ms']:.2f} ms), overrun p99.9 {u['overrun_p99_9_ms']:.2f} ms, "
+            f"gap p99.9 {u['gap_p99_9_ms']:.3f} ms, max {u['gap_max_ms']:.3f} ms")
+
+
+def _format_stalls(s: dict[str, Any]) -> str:
+    if not s["units"]:
+        return "machine stall: no unit of work ran without a context switch"
+    return (f"machine stall (a fixed {s['unit_min_us']:.0f} us unit of work after each solve, no context switch): "
+            f"longest {s['excess_max_ms']:.2f} ms over its fastest, p99.9 {s['excess_p99_9_ms']:.3f} ms, "
+            f"{s['over_1ms']} of {s['units']} over 1 ms ({s['seconds']:.1f} s of it in all)")

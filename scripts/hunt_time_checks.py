@@ -1,15 +1,26 @@
-"""Find the solves whose CPU time runs well past max_cpu_time, and print them with their
-longest stretch between two time checks and their time in the generated functions.
+"""Find the long stretches between two time checks of a solve, and whether they are the
+solver's work or the machine's.
 
     python scripts/hunt_time_checks.py BUILD [STARTS] [--mumps]
+    python scripts/hunt_time_checks.py BUILD [STARTS] --replay K [--mumps]
 
-The same states as ``nhcodegen bench --time-limit 0.005 --clock cpu --seed 0`` (uniform in
-the state box, seed 0, the handle reset every 50 solves), each limited to 5 ms of CPU time;
-a solve above 7.5 ms of CPU is printed. ``--mumps``: IPOPT's MUMPS instead of nhcodegen's
-KKT solver.
+The states are those of ``nhcodegen bench --time-limit 0.005 --seed 0`` (uniform in the
+state box, seed 0, the handle reset every 50 solves).
+
+Without ``--replay``: each solve limited to 5 ms of CPU time; a solve above 7.5 ms of CPU is
+printed with its longest stretch between checks and its time in the generated functions.
+
+With ``--replay K``: no time limit (IPOPT's iteration cap only), so every solve does the same
+work each time it is run from the same handle history. After the pass, the K solves with the
+longest stretch are replayed three times each (reset, then the solves of its block of 50 up
+to it) and the shortest of the replayed stretches is printed beside the first one. A stretch
+that the same work does not repeat was the machine (the thread held back without a context
+switch, as under a hypervisor), not the solver; the replayed figure is what an iteration of
+the solver costs.
 """
 
 import gc
+import resource
 import sys
 import time
 
@@ -17,35 +28,86 @@ import numpy as np
 
 from nhcodegen.bind import CController
 
-LIMIT, REPORT_ABOVE = 0.005, 0.0075
+LIMIT, REPORT_ABOVE, BLOCK = 0.005, 0.0075, 50
+
+
+def states(p, starts: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return np.array([rng.uniform(p.x_lb, p.x_ub) for _ in range(starts)])
+
+
+def context_switches() -> int:
+    usage = resource.getrusage(resource.RUSAGE_THREAD)
+    return usage.ru_nvcsw + usage.ru_nivcsw
+
+
+def run_block(c: CController, xs: np.ndarray, upto: int) -> tuple[float, int]:
+    """Reset, solve the block of ``upto`` up to it; its longest stretch and context switches."""
+    c.reset()
+    for i in range(upto - upto % BLOCK, upto):
+        c(xs[i])
+    switches = context_switches()
+    c(xs[upto])
+    return c.time_check_gap(), context_switches() - switches
+
+
+def hunt(c: CController, xs: np.ndarray) -> int:
+    assert c.set_option("max_cpu_time", LIMIT) == 0
+    found = 0
+    for i, x in enumerate(xs):
+        if i % BLOCK == 0:
+            c.reset()
+        t = time.thread_time()
+        _, info = c(x)
+        cpu = time.thread_time() - t
+        if cpu > REPORT_ABOVE:
+            found += 1
+            print(f"solve {i}: CPU {cpu * 1e3:.2f} ms, wall {info.solve_time * 1e3:.2f} ms, longest stretch between "
+                  f"checks {c.time_check_gap() * 1e3:.2f} ms, {info.iterations} iterations, {info.status}, "
+                  f"functions {c.callback_time() * 1e3:.2f} ms, x0 {np.array2string(x, precision=4)}", flush=True)
+    print(f"{found} of {len(xs)} solves above {REPORT_ABOVE * 1e3:g} ms of CPU (limit {LIMIT * 1e3:g} ms)")
+    return 0
+
+
+def replay(c: CController, xs: np.ndarray, worst: int) -> int:
+    gaps, switches, iterations = np.empty(len(xs)), np.empty(len(xs), dtype=int), np.empty(len(xs), dtype=int)
+    for i, x in enumerate(xs):
+        if i % BLOCK == 0:
+            c.reset()
+        before = context_switches()
+        _, info = c(x)
+        gaps[i], switches[i], iterations[i] = c.time_check_gap(), context_switches() - before, info.iterations
+        if (i + 1) % max(1, len(xs) // 10) == 0:
+            print(f"pass: {i + 1}/{len(xs)}", flush=True)
+    print(f"pass over {len(xs)} solves without a time limit: longest stretch median {np.median(gaps) * 1e3:.3f} ms, "
+          f"p99.9 {np.percentile(gaps, 99.9) * 1e3:.3f} ms, max {gaps.max() * 1e3:.3f} ms; "
+          f"{int(iterations.sum())} iterations")
+    replayed = []
+    for i in np.argsort(gaps)[::-1][:worst]:
+        again = [run_block(c, xs, int(i)) for _ in range(3)]
+        best = min(g for g, _ in again)
+        replayed.append(best)
+        print(f"solve {i}: stretch {gaps[i] * 1e3:.3f} ms ({switches[i]} context switches, {iterations[i]} iterations); "
+              f"replayed {', '.join(f'{g * 1e3:.3f}' for g, _ in again)} ms, shortest {best * 1e3:.3f} ms", flush=True)
+    print(f"the {worst} longest stretches, replayed: at most {max(replayed) * 1e3:.3f} ms "
+          f"(first seen up to {gaps.max() * 1e3:.3f} ms)")
+    return 0
 
 
 def main(argv: list[str]) -> int:
     args = [a for a in argv if not a.startswith("--")]
+    worst = None
+    if "--replay" in argv:
+        worst = int(argv[argv.index("--replay") + 1])
+        args.remove(str(worst))
     build, starts = args[0], int(args[1]) if len(args) > 1 else 30000
-    rng = np.random.default_rng(0)
     gc.collect()
     gc.disable()  # the collector's pauses would land in a solve's CPU time
-    found = 0
     with CController(build) as c:
-        p = c.problem()
-        assert c.set_option("max_cpu_time", LIMIT) == 0
         if "--mumps" in argv:
             assert c.set_option("linear_solver_mumps", 1) == 0
-        for i in range(starts):
-            if i % 50 == 0:
-                c.reset()
-            x = rng.uniform(p.x_lb, p.x_ub)
-            t = time.thread_time()
-            _, info = c(x)
-            cpu = time.thread_time() - t
-            if cpu > REPORT_ABOVE:
-                found += 1
-                print(f"solve {i}: CPU {cpu * 1e3:.2f} ms, wall {info.solve_time * 1e3:.2f} ms, longest stretch between "
-                      f"checks {c.time_check_gap() * 1e3:.2f} ms, {info.iterations} iterations, {info.status}, "
-                      f"functions {c.callback_time() * 1e3:.2f} ms, x0 {np.array2string(x, precision=4)}", flush=True)
-    print(f"{found} of {starts} solves above {REPORT_ABOVE * 1e3:g} ms of CPU (limit {LIMIT * 1e3:g} ms)")
-    return 0
+        xs = states(c.problem(), starts)
+        return hunt(c, xs) if worst is None else replay(c, xs, worst)
 
 
 if __name__ == "__main__":

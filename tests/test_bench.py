@@ -54,3 +54,9 @@ def test_time_limit_study_bounds_every_solve(tmp_path):
     assert r["past_limit"] > 0 and r["statuses"].get("max_cpu_time", 0) > 0  # the limit acted
     assert r["within_bound"] == 40
     assert 0 < r["gap_ms"]["median"] <= r["gap_ms"]["p99_9"] <= r["gap_ms"]["max"]
+    # the solves the scheduler switched out are counted apart; the fixed unit of work ran once
+    # after each of the others
+    unswitched = r["unswitched"]["solves"]
+    assert r["switched_out"] + unswitched == 40 and r["machine_stall"]["units"] == unswitched
+    if unswitched:
+        assert r["unswitched"]["gap_max_ms"] <= r["gap_ms"]["max"] and r["machine_stall"]["unit_min_us"] > 0
