@@ -16,7 +16,8 @@ longest stretch are replayed three times each (reset, then the solves of its blo
 to it) and the shortest of the replayed stretches is printed beside the first one. A stretch
 that the same work does not repeat was the machine (the thread held back without a context
 switch, as under a hypervisor), not the solver; the replayed figure is what an iteration of
-the solver costs.
+the solver costs. Solves the scheduler switched out (a context switch of the thread during
+the solve) are left out of the ranking, and a replay that was switched out is marked.
 """
 
 import gc
@@ -82,15 +83,19 @@ def replay(c: CController, xs: np.ndarray, worst: int) -> int:
     print(f"pass over {len(xs)} solves without a time limit: longest stretch median {np.median(gaps) * 1e3:.3f} ms, "
           f"p99.9 {np.percentile(gaps, 99.9) * 1e3:.3f} ms, max {gaps.max() * 1e3:.3f} ms; "
           f"{int(iterations.sum())} iterations")
+    kept = np.flatnonzero(switches == 0)
+    print(f"{len(xs) - kept.size} solves were switched out by the scheduler; of the others the longest stretch: "
+          f"p99.9 {np.percentile(gaps[kept], 99.9) * 1e3:.3f} ms, max {gaps[kept].max() * 1e3:.3f} ms")
     replayed = []
-    for i in np.argsort(gaps)[::-1][:worst]:
+    for i in kept[np.argsort(gaps[kept])[::-1][:worst]]:
         again = [run_block(c, xs, int(i)) for _ in range(3)]
-        best = min(g for g, _ in again)
-        replayed.append(best)
-        print(f"solve {i}: stretch {gaps[i] * 1e3:.3f} ms ({switches[i]} context switches, {iterations[i]} iterations); "
-              f"replayed {', '.join(f'{g * 1e3:.3f}' for g, _ in again)} ms, shortest {best * 1e3:.3f} ms", flush=True)
-    print(f"the {worst} longest stretches, replayed: at most {max(replayed) * 1e3:.3f} ms "
-          f"(first seen up to {gaps.max() * 1e3:.3f} ms)")
+        clean = [g for g, switched in again if switched == 0] or [min(g for g, _ in again)]
+        replayed.append(min(clean))
+        print(f"solve {i}: stretch {gaps[i] * 1e3:.3f} ms ({iterations[i]} iterations); replayed "
+              f"{', '.join(f'{g * 1e3:.3f}' + ('*' if switched else '') for g, switched in again)} ms "
+              f"(* switched out), shortest {min(clean) * 1e3:.3f} ms", flush=True)
+    print(f"the {worst} longest stretches of solves that kept the processor, replayed: at most "
+          f"{max(replayed) * 1e3:.3f} ms (first seen up to {gaps[kept].max() * 1e3:.3f} ms)")
     return 0
 
 
