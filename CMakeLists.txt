@@ -21,7 +21,7 @@ target_include_directories(nhmpc_runtime PUBLIC $<BUILD_INTERFACE:${CMAKE_CURREN
     $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/nhmpc>)
 target_include_directories(nhmpc_runtime SYSTEM PUBLIC ${IPOPT_INCLUDE_DIRS})
 target_compile_options(nhmpc_runtime PUBLIC ${IPOPT_CFLAGS_OTHER})
-target_link_libraries(nhmpc_runtime PUBLIC ipopt stdc++ m)
+target_link_libraries(nhmpc_runtime PUBLIC ipopt stdc++ m ${CMAKE_DL_LIBS})
 
 # `cmake --install` puts the runtime, its headers and a CMake package there: firmware says
 # find_package(nhmpc) and links nhmpc::runtime; a generated tree added after it reuses that runtime

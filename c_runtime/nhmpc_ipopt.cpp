@@ -14,6 +14,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <dlfcn.h>
 #include <ctime>
 #include <mutex>
 #include <new>
@@ -163,6 +164,14 @@ private:
 };
 
 }  // namespace
+
+// true while this thread is inside an IPOPT run of an nhmpc solve (IPOPT's timers, below)
+static thread_local bool inside_nhmpc_solve = false;
+
+struct InsideSolve {
+    InsideSolve() { inside_nhmpc_solve = true; }
+    ~InsideSolve() { inside_nhmpc_solve = false; }
+};
 
 // Debian's MUMPS (sequential build, still selectable) keeps global state and is not
 // thread-safe, and the KKT solver's pivot-order hint (nhmpc_kkt_set_order) is process-wide:
@@ -347,6 +356,7 @@ int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z
     Ipopt::ApplicationReturnStatus status;
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
+        const InsideSolve inside;
         s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
         s->app->Options()->SetNumericValue("mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
         if (!s->solved_once) {
@@ -477,11 +487,25 @@ double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0
 // start and end of every timed task, some twenty times an iteration, for its timing
 // statistics and its own max_cpu_time; the adapter enforces the time limits itself and never
 // sets IPOPT's. IPOPT calls these through its PLT, so a program that links this adapter
-// supplies them in IPOPT's place: same iterates, about 14 % less time per solve (docs/
-// performance.md). IPOPT's statistics then report zero CPU time; compile with
-// -DNHMPC_KEEP_IPOPT_TIMERS to keep IPOPT's own.
+// supplies them in IPOPT's place: inside an nhmpc solve they return 0 (same iterates, about
+// 14 % less time per solve, docs/performance.md); anywhere else, in a program that also uses
+// IPOPT for its own problems, they forward to IPOPT's, so its max_cpu_time still acts. Weak:
+// a program that links IPOPT statically keeps IPOPT's definitions. -DNHMPC_KEEP_IPOPT_TIMERS
+// leaves them out.
+namespace {
+
+Ipopt::Number ipopt_own_time(const char *symbol) {
+    void *found = dlsym(RTLD_NEXT, symbol);
+    if (found == nullptr) return 0.0;
+    Ipopt::Number (*own)() = nullptr;
+    std::memcpy(&own, &found, sizeof own);  // an object pointer to a function pointer, as POSIX allows
+    return own();
+}
+
+}  // namespace
+
 namespace Ipopt {
-Number CpuTime() { return 0.0; }
-Number SysTime() { return 0.0; }
+__attribute__((weak)) Number CpuTime() { return inside_nhmpc_solve ? 0.0 : ipopt_own_time("_ZN5Ipopt7CpuTimeEv"); }
+__attribute__((weak)) Number SysTime() { return inside_nhmpc_solve ? 0.0 : ipopt_own_time("_ZN5Ipopt7SysTimeEv"); }
 }  // namespace Ipopt
 #endif

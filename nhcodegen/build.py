@@ -61,14 +61,14 @@ def pkg_config(settings: codegen.BuildSettings, problem_name: str) -> str:
         include = os.environ.get("NHMPC_IPOPT_INCLUDE_DIR")
         cflags = "-I${prefix}" + (f" -I{include}" if include else "")
         requires = [] if include else ["Requires.private: ipopt"]
-        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm"
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} -lipopt -lstdc++ -lm -ldl"
     else:
         target = targets.get(settings.target)
         head[1] = head[1].replace("#   cc ", f"#   {target.tool('gcc')} ")
         head.append(f"sysroot={targets.sysroot()}")
         libdirs = ":".join(f"${{sysroot}}{d}" for d in ("/usr/lib", f"/usr/lib/{target.triple}", f"/lib/{target.triple}"))
         cflags = "-I${prefix} --sysroot=${sysroot} -I${sysroot}/usr/include/coin"
-        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm"
+        libs = f"${{prefix}}/{files['library']} ${{prefix}}/{files['runtime_library']} --sysroot=${{sysroot}} -L${{sysroot}}/usr/lib -Wl,-rpath-link,{libdirs} -lipopt -lstdc++ -lm -ldl"
     return "\n".join([*head, "", f"Name: {name}", f"Description: nhcodegen controller for problem {problem_name}",
                       f"Version: {codegen.__version__}", *requires, f"Cflags: {cflags}", f"Libs: {libs}", ""])
 

@@ -1,5 +1,6 @@
 """Two controller handles used from two threads give the results of sequential use."""
 
+import os
 import subprocess
 import threading
 
@@ -74,6 +75,79 @@ def test_two_threads_in_c_equal_sequential(nh_build, tmp_path):
     src.write_text(C_THREADS)
     exe = tmp_path / "threads"
     subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I", str(nh_build), "-I", "/usr/include/coin",
-                    str(src), str(nh_build / "libnhmpc.a"), str(nh_build / "libnhmpc_runtime.a"), "-lipopt", "-lstdc++", "-lm", "-pthread", "-o", str(exe)], check=True)
+                    str(src), str(nh_build / "libnhmpc.a"), str(nh_build / "libnhmpc_runtime.a"), "-lipopt", "-lstdc++", "-lm", "-ldl", "-pthread", "-o", str(exe)], check=True)
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0 and "IDENTICAL" in proc.stdout, proc.stdout + proc.stderr
+
+
+C_OTHER_IPOPT = r"""
+/* A program that links the controller and also solves a problem of its own with IPOPT, under
+ * IPOPT's own max_cpu_time: the adapter's replacement of IPOPT's timers must not reach it. */
+#include <stdio.h>
+#include "IpStdCInterface.h"
+#include "nhmpc.h"
+#define N 200
+static Bool f(Index n, Number *x, Bool fresh, Number *obj, UserDataPtr data)
+{ int i; double s = 0; (void)fresh; (void)data; for (i = 0; i < n; ++i) { double d = x[i] - 1; s += d * d * d * d + 0.01 * x[i] * x[i]; } *obj = s; return TRUE; }
+static Bool grad(Index n, Number *x, Bool fresh, Number *g, UserDataPtr data)
+{ int i; (void)fresh; (void)data; for (i = 0; i < n; ++i) { double d = x[i] - 1; g[i] = 4 * d * d * d + 0.02 * x[i]; } return TRUE; }
+static Bool cons(Index n, Number *x, Bool fresh, Index m, Number *g, UserDataPtr data)
+{ (void)n; (void)x; (void)fresh; (void)m; (void)g; (void)data; return TRUE; }
+static Bool jac(Index n, Number *x, Bool fresh, Index m, Index nele, Index *r, Index *c, Number *v, UserDataPtr data)
+{ (void)n; (void)x; (void)fresh; (void)m; (void)nele; (void)r; (void)c; (void)v; (void)data; return TRUE; }
+static Bool hess(Index n, Number *x, Bool fresh, Number of, Index m, Number *l, Bool fresh_l, Index nele, Index *r, Index *c,
+                 Number *v, UserDataPtr data)
+{
+    int i; (void)fresh; (void)m; (void)l; (void)fresh_l; (void)nele; (void)data;
+    for (i = 0; i < n; ++i) {
+        if (v == NULL) { r[i] = i; c[i] = i; } else { double d = x[i] - 1; v[i] = of * (12 * d * d + 0.02); }
+    }
+    return TRUE;
+}
+static int solve_own(double max_cpu_time)
+{
+    Number lower[N], upper[N], x[N], obj;
+    int i, status;
+    IpoptProblem p;
+    for (i = 0; i < N; ++i) { lower[i] = -10; upper[i] = 10; x[i] = -5; }
+    p = CreateIpoptProblem(N, lower, upper, 0, NULL, NULL, 0, N, 0, f, cons, grad, jac, hess);
+    AddIpoptNumOption(p, "max_cpu_time", max_cpu_time);
+    AddIpoptIntOption(p, "print_level", 0);
+    AddIpoptStrOption(p, "sb", "yes");
+    status = IpoptSolve(p, x, NULL, &obj, NULL, NULL, NULL, NULL);
+    FreeIpoptProblem(p);
+    return status;
+}
+int main(void)
+{
+    nhmpc_solver *s = NULL;
+    double x0[NHMPC_NX] = {0, 3.14159265358979, 0, 0}, u0[NHMPC_NU];
+    nhmpc_info info;
+    int controller, cut, free_run;
+    if (nhmpc_init(&s) != NHMPC_OK) return 2;
+    controller = nhmpc_solve(s, x0, u0, &info);
+    cut = solve_own(1e-6);      /* IPOPT's own limit: Maximum_CpuTime_Exceeded (-4) */
+    free_run = solve_own(1e6);  /* Solve_Succeeded (0) */
+    printf("controller %d own-limited %d own-free %d\n", controller, cut, free_run);
+    nhmpc_free(s);
+    return controller == NHMPC_OK && cut == -4 && free_run == 0 ? 0 : 1;
+}
+"""
+
+
+def test_ipopt_timers_are_replaced_only_inside_a_solve(nh_build, tmp_path):
+    """The adapter answers IPOPT's CPU-time reads with 0 only during its own solves: a program
+    that also uses IPOPT for its own problem keeps IPOPT's max_cpu_time."""
+    src = tmp_path / "other.c"
+    src.write_text(C_OTHER_IPOPT)
+    exe = tmp_path / "other"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I", str(nh_build), "-I", "/usr/include/coin",
+                    str(src), str(nh_build / "libnhmpc.a"), str(nh_build / "libnhmpc_runtime.a"), "-lipopt", "-lstdc++", "-lm", "-ldl",
+                    "-o", str(exe)], check=True)
+    env = {**os.environ, "LD_DEBUG": "bindings"}
+    proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+    assert "own-limited -4 own-free 0" in proc.stdout, proc.stdout
+    # and IPOPT's reads were bound to the program's definitions all along
+    assert any("`_ZN5Ipopt7CpuTimeEv'" in line and line.split(" to ")[1].lstrip().startswith(str(exe))
+               for line in proc.stderr.splitlines() if " to " in line), proc.stderr[-2000:]

@@ -1,12 +1,12 @@
 /* Firmware example: the generated pendulum controller linked as a plain static library.
  *
- * No Python anywhere: this program includes nhmpc.h, links libnhmpc.a, libnhmpc_runtime.a, -lipopt, -lstdc++ and -lm,
+ * No Python anywhere: this program includes nhmpc.h, links libnhmpc.a, libnhmpc_runtime.a, -lipopt, -lstdc++, -lm and -ldl,
  * and runs the paper's 250-step swing-up against its own RK4 model of the cart-pole
  * (written here by hand, independently of the generated code), as firmware would
  * against the real plant. Build it with CMake (see CMakeLists.txt beside this file) or:
  *
  *     cc -std=c99 -O2 -I BUILD_DIR -I /usr/include/coin firmware_pendulum.c \
- *        BUILD_DIR/libnhmpc.a BUILD_DIR/libnhmpc_runtime.a -lipopt -lstdc++ -lm -o firmware_pendulum
+ *        BUILD_DIR/libnhmpc.a BUILD_DIR/libnhmpc_runtime.a -lipopt -lstdc++ -lm -ldl -o firmware_pendulum
  *
  * Output: one CSV line per step, then "# key value" summary lines. Exit status 0 when
  * the swing-up stays feasible and ends within 0.01 of the origin. */
