@@ -304,7 +304,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     time the process was not running), the longest stretch between two time checks
     (``time_check_gap``; under max_wall_time, return <= time_limit + 2 gaps) and whether the
     thread was switched out during it. After each solve a fixed unit of work (about 0.2 ms) is
-    timed the same way: on a virtual machine the host can hold the thread without a context
+    timed on the wall clock: on a virtual machine the host can hold the thread without a context
     switch the guest sees, and that unit shows how long (the "machine stall" figures)."""
     if clock not in ("wall", "cpu"):
         raise NhError(f"clock {clock!r}: choose wall or cpu", args_named=("clock",))
@@ -321,7 +321,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
     build(BuildSettings(controller, horizon, tail, problem_ref, model if tail else None), build_dir)
     rng = np.random.default_rng(seed)
     wall, cpu, gap, statuses = np.empty(starts), np.empty(starts), np.empty(starts), {}
-    switched, probe = np.zeros(starts, dtype=bool), np.empty(starts)
+    switched, probe, probe_switched = np.zeros(starts, dtype=bool), np.empty(starts), np.zeros(starts, dtype=bool)
     report_every = max(1, starts // 20)
     # Python's cyclic collector would add its pauses to the CPU time measured around a solve
     gc.collect()
@@ -335,15 +335,16 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             if i % 50 == 0:
                 c.reset()
             x = rng.uniform(problem.x_lb, problem.x_ub)
-            switches = _context_switches()
+            before = _context_switches()
             t_cpu = time.thread_time()
             _, info = c(x)
             cpu[i] = time.thread_time() - t_cpu
-            wall[i], gap[i] = info.solve_time, c.time_check_gap()
-            t_probe = time.thread_time()
+            after = _context_switches()
+            wall[i], gap[i], switched[i] = info.solve_time, c.time_check_gap(), after != before
+            t_probe = time.perf_counter()
             sum(range(PROBE_LENGTH))
-            probe[i] = time.thread_time() - t_probe
-            switched[i] = _context_switches() != switches
+            probe[i] = time.perf_counter() - t_probe
+            probe_switched[i] = _context_switches() != after
             statuses[info.status] = statuses.get(info.status, 0) + 1
             if progress and (i + 1) % report_every == 0:
                 print(f"bench: time limit {i + 1}/{starts}", flush=True)
@@ -360,7 +361,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             "gap_ms": {"median": float(np.median(gap) * 1e3), "p99_9": float(np.percentile(gap, 99.9) * 1e3), "max": float(gap.max() * 1e3)},
             "past_limit": int((late > 0).sum()), "within_bound": int((wall <= time_limit + 2 * gap + 1e-9).sum()),
             "switched_out": int(switched.sum()), "unswitched": _unswitched(late[~switched], gap[~switched]),
-            "machine_stall": _stalls(probe[~switched])}
+            "machine_stall": _stalls(probe[~probe_switched])}
 
 
 PROBE_LENGTH = 20000  # sum(range(n)) runs in C: a fixed unit of work of about 0.2 ms
@@ -382,13 +383,14 @@ def _unswitched(late: np.ndarray, gap: np.ndarray) -> dict[str, Any]:
 
 
 def _stalls(probe: np.ndarray) -> dict[str, Any]:
-    """How much longer than its fastest run the fixed unit of work took, without a context switch."""
+    """How much longer (wall clock) than its fastest run the fixed unit of work took, over the
+    units that ran without a context switch."""
     if probe.size == 0:
         return {"units": 0}
     excess = probe - probe.min()
     return {"units": int(probe.size), "unit_min_us": float(probe.min() * 1e6), "excess_max_ms": float(excess.max() * 1e3),
             "excess_p99_9_ms": float(np.percentile(excess, 99.9) * 1e3), "over_1ms": int((excess > 1e-3).sum()),
-            "seconds": float(probe.sum())}
+            "units_seconds": float(probe.sum())}
 
 
 def format_time_limit(r: dict[str, Any]) -> str:
@@ -421,6 +423,6 @@ def _format_unswitched(r: dict[str, Any]) -> str:
 def _format_stalls(s: dict[str, Any]) -> str:
     if not s["units"]:
         return "machine stall: no unit of work ran without a context switch"
-    return (f"machine stall (a fixed {s['unit_min_us']:.0f} us unit of work after each solve, no context switch): "
-            f"longest {s['excess_max_ms']:.2f} ms over its fastest, p99.9 {s['excess_p99_9_ms']:.3f} ms, "
-            f"{s['over_1ms']} of {s['units']} over 1 ms ({s['seconds']:.1f} s of it in all)")
+    return (f"machine stall (a fixed {s['unit_min_us']:.0f} us unit of work after each solve, wall clock, the "
+            f"{s['units']} units without a context switch, {s['units_seconds']:.1f} s in all): longest "
+            f"{s['excess_max_ms']:.2f} ms over its fastest, p99.9 {s['excess_p99_9_ms']:.3f} ms, {s['over_1ms']} over 1 ms")

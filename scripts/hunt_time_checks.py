@@ -20,6 +20,7 @@ the solver costs. Solves the scheduler switched out (a context switch of the thr
 the solve) are left out of the ranking, and a replay that was switched out is marked.
 """
 
+import argparse
 import gc
 import resource
 import sys
@@ -84,35 +85,46 @@ def replay(c: CController, xs: np.ndarray, worst: int) -> int:
           f"p99.9 {np.percentile(gaps, 99.9) * 1e3:.3f} ms, max {gaps.max() * 1e3:.3f} ms; "
           f"{int(iterations.sum())} iterations")
     kept = np.flatnonzero(switches == 0)
+    if kept.size == 0:
+        print(f"every one of the {len(xs)} solves was switched out by the scheduler: nothing to replay")
+        return 1
     print(f"{len(xs) - kept.size} solves were switched out by the scheduler; of the others the longest stretch: "
           f"p99.9 {np.percentile(gaps[kept], 99.9) * 1e3:.3f} ms, max {gaps[kept].max() * 1e3:.3f} ms")
     replayed = []
     for i in kept[np.argsort(gaps[kept])[::-1][:worst]]:
-        again = [run_block(c, xs, int(i)) for _ in range(3)]
-        clean = [g for g, switched in again if switched == 0] or [min(g for g, _ in again)]
-        replayed.append(min(clean))
+        tries = [run_block(c, xs, int(i)) for _ in range(3)]
+        while all(switched for _, switched in tries) and len(tries) < 10:
+            tries.append(run_block(c, xs, int(i)))
+        clean = [g for g, switched in tries if switched == 0]
+        if clean:
+            replayed.append(min(clean))
         print(f"solve {i}: stretch {gaps[i] * 1e3:.3f} ms ({iterations[i]} iterations); replayed "
-              f"{', '.join(f'{g * 1e3:.3f}' + ('*' if switched else '') for g, switched in again)} ms "
-              f"(* switched out), shortest {min(clean) * 1e3:.3f} ms", flush=True)
-    print(f"the {worst} longest stretches of solves that kept the processor, replayed: at most "
+              f"{', '.join(f'{g * 1e3:.3f}' + ('*' if switched else '') for g, switched in tries)} ms "
+              f"(* switched out, left out)" + (f", shortest {min(clean) * 1e3:.3f} ms" if clean else ""), flush=True)
+    if not replayed:
+        print("every replay was switched out by the scheduler: no figure")
+        return 1
+    print(f"the longest stretches of solves that kept the processor, replayed ({len(replayed)} of {worst}): at most "
           f"{max(replayed) * 1e3:.3f} ms (first seen up to {gaps[kept].max() * 1e3:.3f} ms)")
     return 0
 
 
 def main(argv: list[str]) -> int:
-    args = [a for a in argv if not a.startswith("--")]
-    worst = None
-    if "--replay" in argv:
-        worst = int(argv[argv.index("--replay") + 1])
-        args.remove(str(worst))
-    build, starts = args[0], int(args[1]) if len(args) > 1 else 30000
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("build")
+    parser.add_argument("starts", nargs="?", type=int, default=30000)
+    parser.add_argument("--replay", type=int, metavar="K", help="no time limit; replay the K longest stretches")
+    parser.add_argument("--mumps", action="store_true", help="IPOPT's MUMPS instead of nhcodegen's KKT solver")
+    args = parser.parse_args(argv)
+    if args.starts < 1 or (args.replay is not None and args.replay < 1):
+        parser.error("STARTS and K must be at least 1")
     gc.collect()
     gc.disable()  # the collector's pauses would land in a solve's CPU time
-    with CController(build) as c:
-        if "--mumps" in argv:
+    with CController(args.build) as c:
+        if args.mumps:
             assert c.set_option("linear_solver_mumps", 1) == 0
-        xs = states(c.problem(), starts)
-        return hunt(c, xs) if worst is None else replay(c, xs, worst)
+        xs = states(c.problem(), args.starts)
+        return hunt(c, xs) if args.replay is None else replay(c, xs, args.replay)
 
 
 if __name__ == "__main__":

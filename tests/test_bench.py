@@ -3,6 +3,9 @@
 import json
 import math
 
+import numpy as np
+import pytest
+
 from conftest import REPO, run_cli
 
 
@@ -43,20 +46,47 @@ def test_bench_json_is_well_formed(tmp_path):
     assert "--steps 0" in text
 
 
-def test_time_limit_study_bounds_every_solve(tmp_path):
+@pytest.fixture(scope="module")
+def time_limit_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("time_limit") / "tl"
+
+
+def test_time_limit_study_bounds_every_solve(time_limit_dir):
     """bench --time-limit: every solve returned within the limit plus two time-check gaps (the
     identity the controller's time checks guarantee), and the figures add up."""
     proc = run_cli("bench", "--time-limit", 0.002, "--starts", 40, "--seed", 3, "--controller", "baseline",
-                   "-o", tmp_path / "tl", "--json", check=True, timeout=900)
+                   "-o", time_limit_dir, "--json", check=True, timeout=900)
     r = json.loads(proc.stdout)
     print(f"seed {r['seed']}: statuses {r['statuses']}")
     assert r["clock"] == "wall" and r["starts"] == 40 and sum(r["statuses"].values()) == 40
     assert r["past_limit"] > 0 and r["statuses"].get("max_cpu_time", 0) > 0  # the limit acted
     assert r["within_bound"] == 40
     assert 0 < r["gap_ms"]["median"] <= r["gap_ms"]["p99_9"] <= r["gap_ms"]["max"]
-    # the solves the scheduler switched out are counted apart; the fixed unit of work ran once
-    # after each of the others
-    unswitched = r["unswitched"]["solves"]
-    assert r["switched_out"] + unswitched == 40 and r["machine_stall"]["units"] == unswitched
-    if unswitched:
-        assert r["unswitched"]["gap_max_ms"] <= r["gap_ms"]["max"] and r["machine_stall"]["unit_min_us"] > 0
+
+
+def test_time_limit_study_sets_apart_the_solves_switched_out(time_limit_dir, monkeypatch):
+    """The context switches of the thread are read before and after each solve and after the
+    unit of work that follows it: a switch inside a solve sets that solve apart, a switch inside
+    the unit sets the unit apart, and neither touches the other (scripted switch counts, the
+    build of the test above)."""
+    from nhcodegen import bench
+    counts = []
+    for i in range(40):
+        base = 100 * i
+        after = base + (1 if i % 4 == 1 else 0)
+        counts += [base, after, after + (1 if i % 5 == 2 else 0)]
+    sequence = iter(counts)
+    monkeypatch.setattr(bench, "_context_switches", lambda: next(sequence))
+    r = bench.time_limit_study(time_limit_dir, 0.002, 40, seed=3, controller="baseline", progress=False)
+    assert r["switched_out"] == 10 and r["unswitched"]["solves"] == 30
+    assert r["machine_stall"]["units"] == 32 and r["machine_stall"]["unit_min_us"] > 0
+    text = bench.format_time_limit(r)
+    assert "10 solves switched out by the scheduler; the other 30" in text and "the 32 units without a context switch" in text
+
+
+def test_time_limit_figures_when_every_solve_was_switched_out():
+    from nhcodegen import bench
+    empty = np.array([])
+    assert bench._unswitched(empty, empty) == {"solves": 0} and bench._stalls(empty) == {"units": 0}
+    assert "every solve was switched out" in bench._format_unswitched({"unswitched": {"solves": 0}, "switched_out": 7})
+    assert "no unit of work ran without a context switch" in bench._format_stalls({"units": 0})
