@@ -271,20 +271,13 @@ def check_sizes(args: argparse.Namespace) -> None:
 # ---------------------------------------------------------------------------- commands
 def resolve_controller(args: argparse.Namespace, problem) -> tuple[str, int, int]:
     """Fill in the horizon and tail defaults from the problem."""
-    from .variants import get
+    from . import limits
+    from .variants import default_horizons
 
     ctrl = args.controller
-    variant = get(ctrl)
-    if args.horizon is None:
-        horizon = problem.horizon if variant.full_horizon else problem.short_horizon
-    else:
-        horizon = args.horizon
-    if args.tail is None:
-        tail = problem.horizon - horizon if variant.needs_tail else 0
-    else:
+    horizon, tail = default_horizons(ctrl, problem, args.horizon)
+    if args.tail is not None:
         tail = args.tail
-    from . import limits
-
     limits.check("horizon", horizon)  # also the problem's defaults: a model file can ask for any size
     limits.check("tail", tail)
     return ctrl, horizon, tail
@@ -371,10 +364,13 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     from .dataset import DataSpec, generate
     from .problem import load_problem
 
+    from .variants import default_horizons
+
     problem = load_problem(args.problem)
-    horizon = problem.short_horizon if args.horizon is None else args.horizon
-    tail = problem.horizon - horizon if args.tail is None else args.tail
-    if args.tail is None and tail < 1:
+    horizon, tail = default_horizons("phi_gamma", problem, args.horizon)
+    if args.tail is not None:
+        tail = args.tail
+    elif tail < 1:
         raise NhError(f"--horizon {horizon}: leaves no tail of the problem's N = {problem.horizon}; pass --tail")
     from . import limits
 

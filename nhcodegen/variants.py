@@ -79,8 +79,10 @@ def get(name: str) -> Variant:
     return variant
 
 
-def default_horizons(name: str, problem) -> tuple[int, int]:
-    """(horizon with the real model, network tail) from the problem's N and M."""
+def default_horizons(name: str, problem, horizon: int | None = None) -> tuple[int, int]:
+    """(horizon with the real model, network tail) from the problem's N and M; a given horizon
+    keeps the tail reaching to N (the command line's --horizon without --tail)."""
     variant = get(name)
-    horizon = problem.horizon if variant.full_horizon else problem.short_horizon
+    if horizon is None:
+        horizon = problem.horizon if variant.full_horizon else problem.short_horizon
     return horizon, (problem.horizon - horizon) if variant.needs_tail else 0
