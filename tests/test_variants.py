@@ -87,3 +87,27 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
             penalised += bool(np.any(tail[:, 0] > 1.2) or np.any(tail[:, 0] < -1.2))
             x = np.asarray(plant(x, u)).reshape(-1)
     assert penalised > 0  # the comparison above covered solves in which the penalty was active
+
+
+@pytest.mark.parametrize("model, horizons", [("torque_pendulum", (15, 45))])
+def test_shipped_network_of_an_example_model_is_found_with_the_problems_horizons(model, horizons):
+    """`nhcodegen build --problem examples/models/MODEL.py` (no --model, --horizon, --tail): the
+    problem's own M and N - M, and the network shipped for exactly those (no C build needed)."""
+    from nhcodegen import cli
+    from nhcodegen.models import default_model
+    from nhcodegen.problem import load_problem
+
+    path = REPO / "examples" / "models" / f"{model}.py"
+    problem = load_problem(str(path))
+    args = cli.build_parser().parse_args(["build", "--problem", str(path), "-o", "unused"])
+    ctrl, horizon, tail = cli.resolve_controller(args, problem)
+    assert (ctrl, horizon, tail) == ("nh", problem.short_horizon, problem.horizon - problem.short_horizon) == ("nh", *horizons)
+    shipped = default_model(problem, "state", horizon, tail)
+    assert shipped.parent == REPO / "nhcodegen" / "data" and shipped.name == f"{model}_state_{horizon}_{tail}.npz"
+    net = controller_network(problem, ctrl, horizon, tail, None)
+    assert (net.n_in, net.n_out) == (problem.nx, problem.nx * tail)
+    assert (net.metadata["horizon"], net.metadata["tail"]) == (horizon, tail)
+    assert net.metadata["problem_digest"] == problem.digest()
+    # --horizon alone keeps the tail reaching to the problem's N
+    args = cli.build_parser().parse_args(["build", "--problem", str(path), "--horizon", "10", "-o", "unused"])
+    assert cli.resolve_controller(args, problem) == ("nh", 10, problem.horizon - 10)
