@@ -2,8 +2,9 @@
 
 The pendulum networks for (M, tail) = (8, 22) live in ``nhcodegen/data``, and the state network
 of ``examples/models/pendulum_setpoint.py`` (trained over its setpoint p_ref) and of
-``examples/models/pendulum_mass.py`` (over the pole mass), and the state network of
-``examples/models/torque_pendulum.py`` for its own horizons (15, 45); their metadata
+``examples/models/pendulum_mass.py`` (over the pole mass), and the state networks of
+``examples/models/torque_pendulum.py`` and ``examples/models/planar_quadrotor.py`` for their
+own horizons ((15, 45) and (6, 14)); their metadata
 holds the exact ``datagen`` and ``train`` commands that produced them.
 """
 
@@ -19,7 +20,8 @@ SHIPPED = {("pendulum", "state", 8, 22): "pendulum_state_8_22.npz",
            ("pendulum", "imitation", 8, 22): "pendulum_imitation_8_22.npz",
            ("pendulum_setpoint", "state", 8, 22): "pendulum_setpoint_state_8_22.npz",
            ("pendulum_mass", "state", 8, 22): "pendulum_mass_state_8_22.npz",
-           ("torque_pendulum", "state", 15, 45): "torque_pendulum_state_15_45.npz"}
+           ("torque_pendulum", "state", 15, 45): "torque_pendulum_state_15_45.npz",
+           ("planar_quadrotor", "state", 6, 14): "planar_quadrotor_state_6_14.npz"}
 
 
 def controller_network(problem, controller: str, horizon: int, tail: int, model: str | None):

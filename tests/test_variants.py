@@ -89,7 +89,7 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
     assert penalised > 0  # the comparison above covered solves in which the penalty was active
 
 
-@pytest.mark.parametrize("model, horizons", [("torque_pendulum", (15, 45))])
+@pytest.mark.parametrize("model, horizons", [("torque_pendulum", (15, 45)), ("planar_quadrotor", (6, 14))])
 def test_shipped_network_of_an_example_model_is_found_with_the_problems_horizons(model, horizons):
     """`nhcodegen build --problem examples/models/MODEL.py` (no --model, --horizon, --tail): the
     problem's own M and N - M, and the network shipped for exactly those (no C build needed)."""
