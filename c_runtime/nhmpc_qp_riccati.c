@@ -32,11 +32,12 @@
 #define QP_PIVOT_MIN 1e-14
 
 typedef struct {
-    int nz, ns, m, n_act;
-    int *idx;          /* active inequality i: z index j (box) or nz + r (row r of C) */
+    int nz, ns, m, n_act, n_box, n_rows;
+    int *idx;          /* inequality i: z index j (box, i < n_box) or nz + p (present row p, i >= n_box) */
+    int *row;          /* present row p (one with a finite bound): its row of C */
     double *sgn, *bnd; /* its sign s and bound b: e_i = s (D_i z - b) >= 0 */
     double *rd;        /* the stationarity residual (zero in the states) */
-    double *Ct, *wrow, *crow; /* C row-major (each row contiguous); per-row sums of W and of Newton terms */
+    double *Ct, *wrow, *crow; /* the present rows of C, row-major (each contiguous); per-row sums of W and of Newton terms */
     double *t, *lam, *dt, *dlam, *rc, *re, *W;
     double *Ht, *q, *zp, *P, *p, *L, *K, *kff, *M1, *G, *v, *Cz, *Cdz;
 } qp_work;
@@ -50,7 +51,7 @@ QP_API int QP_FN(_ocpqp_work_size)(int nx, int nu, int N, int ng)
            + nx * ns + ns * ns + ns + 2 * ng;
 }
 
-QP_API int QP_FN(_ocpqp_iwork_size)(int nx, int nu, int N, int ng) { return qp_m(nx, nu, N, ng); }
+QP_API int QP_FN(_ocpqp_iwork_size)(int nx, int nu, int N, int ng) { return qp_m(nx, nu, N, ng) + ng; }
 
 static void qp_layout(const nhmpc_ocpqp *qp, qp_work *w)
 {
@@ -70,38 +71,44 @@ static void qp_layout(const nhmpc_ocpqp *qp, qp_work *w)
     QP_TAKE(v, w->ns); QP_TAKE(Cz, ng); QP_TAKE(Cdz, ng);
 #undef QP_TAKE
     w->idx = qp->iwork;
+    w->row = qp->iwork + w->m;
 }
 
 /* The inequalities present (finite bounds; x_0 is fixed by its equality and has none):
- * lower and upper bounds of z, then lower and upper rows. */
+ * lower and upper bounds of z, then lower and upper rows. A row without a finite bound is left
+ * out of every product (a caller drops a row by giving it none). */
 static void qp_active(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int j, n = 0;
+    int j, c, p = 0, n = 0;
     for (j = QP_NX(qp); j < w->nz; ++j) {
         if (fabs(qp->lb[j]) < QP_INF) { w->idx[n] = j; w->sgn[n] = 1.0; w->bnd[n++] = qp->lb[j]; }
         if (fabs(qp->ub[j]) < QP_INF) { w->idx[n] = j; w->sgn[n] = -1.0; w->bnd[n++] = qp->ub[j]; }
     }
+    w->n_box = n;
     for (j = 0; j < QP_NG(qp); ++j) {
-        if (fabs(qp->lg[j]) < QP_INF) { w->idx[n] = w->nz + j; w->sgn[n] = 1.0; w->bnd[n++] = qp->lg[j]; }
-        if (fabs(qp->ug[j]) < QP_INF) { w->idx[n] = w->nz + j; w->sgn[n] = -1.0; w->bnd[n++] = qp->ug[j]; }
+        int lo = fabs(qp->lg[j]) < QP_INF, up = fabs(qp->ug[j]) < QP_INF;
+        if (!lo && !up) continue;
+        if (lo) { w->idx[n] = w->nz + p; w->sgn[n] = 1.0; w->bnd[n++] = qp->lg[j]; }
+        if (up) { w->idx[n] = w->nz + p; w->sgn[n] = -1.0; w->bnd[n++] = qp->ug[j]; }
+        for (c = 0; c < QP_NX(qp); ++c) w->Ct[p * QP_NX(qp) + c] = qp->C[j + c * QP_NG(qp)];
+        w->row[p++] = j;
     }
     w->n_act = n;
-    for (j = 0; j < QP_NG(qp); ++j)
-        for (n = 0; n < QP_NX(qp); ++n) w->Ct[j * QP_NX(qp) + n] = qp->C[j + n * QP_NG(qp)];
+    w->n_rows = p;
 }
 
-/* D_i z of inequality i (unsigned): z_j, or (C x_N)_r from Cz */
+/* D_i z of inequality i (unsigned): z_j, or (C x_N)_p from Cz */
 static double qp_dz(const qp_work *w, int i, const double *z, const double *Cz)
 {
     int j = w->idx[i];
-    return j < w->nz ? z[j] : Cz[j - w->nz];
+    return i < w->n_box ? z[j] : Cz[j - w->nz];
 }
 
 static void qp_rows(const nhmpc_ocpqp *qp, const qp_work *w, const double *z, double *Cz)
 {
     int j, c, nx = QP_NX(qp);
     const double *xN = z + QP_N(qp) * (nx + QP_NU(qp));
-    for (j = 0; j < QP_NG(qp); ++j) {
+    for (j = 0; j < w->n_rows; ++j) {
         const double *row = w->Ct + j * nx;
         double acc = 0.0;
         for (c = 0; c < nx; ++c) acc += row[c] * xN[c];
@@ -156,20 +163,16 @@ static void qp_chol_solve(const double *L, int n, double *x)
 /* Backward Riccati factorisation of H + D' W D under the dynamics. */
 static int qp_factor(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = QP_NX(qp), nu = QP_NU(qp), N = QP_N(qp), ng = QP_NG(qp), ns = w->ns;
+    int nx = QP_NX(qp), nu = QP_NU(qp), N = QP_N(qp), ng = w->n_rows, ns = w->ns;
     int i, j, k, a, c;
     double *HN = w->Ht + N * ns * ns;
     memcpy(w->Ht, qp->H, sizeof(double) * (size_t)((N + 1) * ns * ns));
     memset(w->wrow, 0, sizeof(double) * (size_t)ng);
-    for (i = 0; i < w->n_act; ++i) {
-        int r = w->idx[i];
-        if (r < w->nz) {
-            qp_locate(qp, r, &k, &j);
-            w->Ht[k * ns * ns + j + j * ns] += w->W[i];
-        } else {
-            w->wrow[r - w->nz] += w->W[i]; /* a row's lower and upper bound act together */
-        }
+    for (i = 0; i < w->n_box; ++i) {
+        qp_locate(qp, w->idx[i], &k, &j);
+        w->Ht[k * ns * ns + j + j * ns] += w->W[i];
     }
+    for (; i < w->n_act; ++i) w->wrow[w->idx[i] - w->nz] += w->W[i]; /* a row's lower and upper bound act together */
     for (j = 0; j < ng; ++j) { /* H_N += C' diag(wrow) C, upper triangle */
         const double *row = w->Ct + j * nx;
         double wr = w->wrow[j];
@@ -267,15 +270,11 @@ static void qp_riccati_solve(const nhmpc_ocpqp *qp, qp_work *w)
  * then the slack and multiplier steps. */
 static void qp_newton(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int i, c, ng = QP_NG(qp), nx = QP_NX(qp), xN = QP_N(qp) * w->ns;
+    int i, c, ng = w->n_rows, nx = QP_NX(qp), xN = QP_N(qp) * w->ns;
     memcpy(w->q, w->rd, sizeof(double) * (size_t)w->nz);
     memset(w->crow, 0, sizeof(double) * (size_t)ng);
-    for (i = 0; i < w->n_act; ++i) {
-        double coef = w->sgn[i] * (w->rc[i] + w->lam[i] * w->re[i]) / w->t[i];
-        int j = w->idx[i];
-        if (j < w->nz) w->q[j] += coef;
-        else w->crow[j - w->nz] += coef;
-    }
+    for (i = 0; i < w->n_box; ++i) w->q[w->idx[i]] += w->sgn[i] * (w->rc[i] + w->lam[i] * w->re[i]) / w->t[i];
+    for (; i < w->n_act; ++i) w->crow[w->idx[i] - w->nz] += w->sgn[i] * (w->rc[i] + w->lam[i] * w->re[i]) / w->t[i];
     for (i = 0; i < ng; ++i) {
         const double *row = w->Ct + i * nx;
         double cr = w->crow[i];
@@ -297,15 +296,14 @@ static void qp_newton(const nhmpc_ocpqp *qp, qp_work *w)
  * w->rd (zero for the states); returns its largest magnitude. */
 static double qp_multipliers(const nhmpc_ocpqp *qp, qp_work *w)
 {
-    int nx = QP_NX(qp), ng = QP_NG(qp), N = QP_N(qp), ns = w->ns, k, a, i;
-    double res = 0.0;
+    int nx = QP_NX(qp), ng = w->n_rows, N = QP_N(qp), ns = w->ns, k, a, i;
+    double res = 0.0, *lam_row = w->crow; /* the present rows' multipliers (crow is free here) */
     memset(qp->lam_z, 0, sizeof(double) * (size_t)w->nz);
-    for (i = 0; i < ng; ++i) qp->lam_g[i] = 0.0;
-    for (i = 0; i < w->n_act; ++i) {
-        int j = w->idx[i];
-        if (j < w->nz) qp->lam_z[j] -= w->sgn[i] * w->lam[i];
-        else qp->lam_g[j - w->nz] -= w->sgn[i] * w->lam[i];
-    }
+    memset(lam_row, 0, sizeof(double) * (size_t)ng);
+    for (i = 0; i < w->n_box; ++i) qp->lam_z[w->idx[i]] -= w->sgn[i] * w->lam[i];
+    for (; i < w->n_act; ++i) lam_row[w->idx[i] - w->nz] -= w->sgn[i] * w->lam[i];
+    for (i = 0; i < QP_NG(qp); ++i) qp->lam_g[i] = 0.0;
+    for (i = 0; i < ng; ++i) qp->lam_g[w->row[i]] = lam_row[i];
     for (k = N; k >= 0; --k) {
         const double *Hk = qp->H + k * ns * ns, *zk = qp->z + k * ns;
         int n = k < N ? ns : nx;
@@ -316,7 +314,7 @@ static double qp_multipliers(const nhmpc_ocpqp *qp, qp_work *w)
             if (k < N)
                 for (i = 0; i < nx; ++i) acc += qp->AB[k * nx * ns + i + a * nx] * qp->lam_eq[(k + 1) * nx + i];
             else
-                for (i = 0; i < ng; ++i) acc += w->Ct[i * nx + a] * qp->lam_g[i];
+                for (i = 0; i < ng; ++i) acc += w->Ct[i * nx + a] * lam_row[i];
             if (a < nx) lk[a] = k == 0 ? -acc : acc;
             else res = fabs(acc) > res ? fabs(acc) : res;
             w->rd[k * ns + a] = a < nx ? 0.0 : acc;

@@ -158,6 +158,11 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "step)", integer=True, default=50, solvers=_SQP_FAMILY),
     RuntimeOption("qp_tol", 0.0, 1.0, APPLY_SQP_NUM, "the QP's tolerance on complementarity and residuals",
                   low_open=True, default=1e-12, solvers=_SQP_FAMILY),
+    RuntimeOption("tail_row_margin", 0.0, POSITIVE_MAX, APPLY_SQP_NUM, "a tail-bound row whose value at the "
+                  "linearisation point is farther than this times its bound range from both bounds is left out of the "
+                  "step's QP; a step that breaks a row left out is solved again with every row (so the step is the QP's "
+                  "with every row either way); 0.5 or more: every row in every QP", default=0.25, solvers=_SQP_FAMILY,
+                  only_with_tail_rows=True),
     # measured (docs/performance.md): RTI keeps Gauss-Newton (one convex QP per solve, bounded); SQP to
     # convergence takes the exact Hessian (3-4 iterations against 13-50 with Gauss-Newton on the swing-up)
     RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "

@@ -292,6 +292,11 @@ def qp_work_size(nx: int, nu: int, N: int, ng: int) -> int:
             + nx * ns + ns * ns + ns + 2 * ng)
 
 
+def qp_iwork_size(nx: int, nu: int, N: int, ng: int) -> int:
+    """nhmpc_ocpqp_iwork_size: an index per inequality, and one per row of C."""
+    return 2 * (N * (nx + nu) + nx + ng) + ng
+
+
 def sqp_context(ocp: OCP, exported: dict[str, Any], solver: str) -> dict[str, Any]:
     """The numbers templates/nhmpc_sqp.c.j2 needs beyond the IPOPT controller's."""
     from .codegen import c_int_array
@@ -301,7 +306,7 @@ def sqp_context(ocp: OCP, exported: dict[str, Any], solver: str) -> dict[str, An
     return {"sqp": {
         "rti": solver == "rti", "ng": ng, "ns": nx + nu,
         "jac_dst": c_int_array(maps["jac"]), "hess_dst1": c_int_array(maps["hess1"]), "hess_dst2": c_int_array(maps["hess2"]),
-        "qp_work": qp_work_size(nx, nu, M, ng), "qp_iwork": 2 * (M * (nx + nu) + nx + ng),
+        "qp_work": qp_work_size(nx, nu, M, ng), "qp_iwork": qp_iwork_size(nx, nu, M, ng),
     }}
 
 

@@ -89,6 +89,20 @@ def test_rti_verify_every_qp_against_qpsol(nh_rti):
     assert r["qp_steps_compared"] == 249 and r["max_qp_objective_diff"] <= 1e-8 and r["cost_rel_diff"] <= 2e-3
 
 
+def test_rti_far_tail_rows_left_out_give_the_same_steps(nh_rti, pendulum):
+    # 0.5: every tail row in every QP; 0.25 (default) leaves the far ones out; 0.02 leaves out rows
+    # the step then breaks, so those QPs are solved again with every row. Same plans either way.
+    loops = {}
+    for margin in (0.5, 0.25, 0.02):
+        with CController(nh_rti) as c:
+            assert c.set_option("tail_row_margin", margin) == 0
+            loops[margin] = run_closed_loop(pendulum, c, steps=60)
+    for margin in (0.25, 0.02):
+        assert set(loops[margin].statuses) == {"ok"}
+        assert np.max(np.abs(loops[margin].states - loops[0.5].states)) <= 1e-7
+        assert abs(loops[margin].cost - loops[0.5].cost) <= 1e-7 * loops[0.5].cost
+
+
 @pytest.fixture(scope="session")
 def quad_rti(tmp_path_factory):
     out = tmp_path_factory.mktemp("sqp") / "quad_rti"
