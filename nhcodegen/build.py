@@ -169,7 +169,7 @@ def check_output_path(out_dir: Path) -> None:
 
 def generate_sources(ocp: OCP, network: MLP | None, settings: codegen.BuildSettings, out: Path,
                      digest: str) -> dict[str, Any]:
-    exported = codegen.export_functions(ocp, out, settings.name)
+    exported = codegen.export_functions(ocp, out, settings.name, settings.solver)
     if network is not None:
         network.save(out / codegen.NETWORK_FILE)
     files = codegen.render(codegen.render_context(ocp, exported, digest, settings.name, settings.solver), out)

@@ -151,8 +151,9 @@ def _named(fn: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out())
 
 
-def generated_functions(ocp: OCP, name: str = DEFAULT_NAME) -> dict[str, ca.Function]:
-    """The CasADi functions of the controller, by their C names (``name`` + ``_`` + role)."""
+def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = options.SOLVER_IPOPT) -> dict[str, ca.Function]:
+    """The CasADi functions of the controller, by their C names (``name`` + ``_`` + role); the SQP
+    controllers add the Gauss-Newton Hessian (OCP.gauss_newton_hessian)."""
     split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
     if split is None:
         solver = ocp.nlpsol(expand=False)
@@ -164,6 +165,8 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME) -> dict[str, ca.Func
             rsplit = relaxed.split_functions()
             fns.update({f"{name}_relaxed_{n}": _named(rsplit[n], f"{name}_relaxed_{n}")
                         for n in ("nlp_g", "nlp_jac_g", "nlp_hess_l", "tail_adjoint")})
+    if solver != options.SOLVER_IPOPT:
+        fns[f"{name}_nlp_hess_gn"] = _named(ocp.gauss_newton_hessian(), f"{name}_nlp_hess_gn")
     step = ocp.problem.step_function()
     fns[f"{name}_step"] = _named(step, f"{name}_step")
     if ocp.tail_function is not None:
@@ -209,8 +212,9 @@ def contiguous_dense_products(text: str) -> str:
     return text.replace(_DENSE_PRODUCT_STRIDED, _DENSE_PRODUCT_CONTIGUOUS)
 
 
-def export_functions(ocp: OCP, out_dir: Path, name: str = DEFAULT_NAME) -> dict[str, Any]:
-    fns = generated_functions(ocp, name)
+def export_functions(ocp: OCP, out_dir: Path, name: str = DEFAULT_NAME,
+                     solver: str = options.SOLVER_IPOPT) -> dict[str, Any]:
+    fns = generated_functions(ocp, name, solver)
     # the generator's name is CasADi's prefix of its own helpers: two controllers never clash
     cg = ca.CodeGenerator(f"{name}_functions", {"with_header": True, "casadi_int": "int", "verbose": False})
     for fn in fns.values():

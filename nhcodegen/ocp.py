@@ -118,6 +118,13 @@ class OCPSpec:
         return variants.get(self.controller)
 
 
+def within_sparsity(expr: ca.MX, sparsity: ca.Sparsity) -> ca.MX:
+    """expr in the given (larger) sparsity pattern; raises if expr has a nonzero outside it."""
+    if not expr.sparsity().is_subset(sparsity):
+        raise RuntimeError("the Gauss-Newton Hessian has a nonzero outside the Lagrangian Hessian's pattern")
+    return ca.project(expr, sparsity)
+
+
 class OCP:
     """The NLP of one controller, built once; solves differ only in ``p`` and the start."""
 
@@ -305,6 +312,7 @@ class OCP:
         h_net = at_xM(ca.mtimes([J.T, sigma * d2cost, J]) + Hc, nx)
         h_net = ca.vertcat(ca.MX(int(i_xM[0]), n_w), h_net, ca.MX(n_w - int(i_xM[-1]) - 1, n_w))
         hess = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_g[:n_stage], g_stage), w)[0] + h_net)
+        hess_gn = within_sparsity(ca.triu(ca.hessian(sigma * f_stage, w)[0] + h_net), hess.sparsity())
         xy = ["x", "p", "y"]
         return {
             "nlp_f": ca.Function("nlp_f", [w, p, y], [f_stage + cost], xy, ["f"]),
@@ -313,9 +321,26 @@ class OCP:
             "nlp_jac_g": ca.Function("nlp_jac_g", [w, p, y, J_in], [g, jac_g], [*xy, "J"], ["g", "jac_g_x"]),
             "nlp_hess_l": ca.Function("nlp_hess_l", [w, p, sigma, lam_g, y, J_in, Hc_in], [hess],
                                       ["x", "p", "lam_f", "lam_g", "y", "J", "Hc"], ["triu_hess_gamma_x_x"]),
+            "nlp_hess_gn": ca.Function("nlp_hess_gn", [w, p, sigma, lam_g, y, J_in, Hc_in], [hess_gn],
+                                       ["x", "p", "lam_f", "lam_g", "y", "J", "Hc"], ["triu_hess_gamma_x_x"]),
             "tail_adjoint": ca.Function("tail_adjoint", [y, sigma, lam_g, *cost_args], [c],
                                         ["y", "lam_f", "lam_g", "p"][:3 + len(cost_args)], ["c"]),
         }
+
+    def gauss_newton_hessian(self) -> ca.Function:
+        """nlp_hess_l at lam_g = 0 (with a network, the caller passes Hc = 0): the objective's
+        Hessian, the Gauss-Newton matrix of the SQP controllers. Same inputs and output sparsity as
+        nlp_hess_l (split_functions' or nlpsol's), so it fills the same places; without the
+        constraints' second derivatives, which nlp_hess_l evaluates even when they are multiplied
+        by zero (the dynamics' Hessians: most of its cost)."""
+        split = self.split_functions()
+        if split is not None:
+            return split["nlp_hess_gn"]
+        full = self.nlpsol(expand=False).get_function("nlp_hess_l")
+        sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
+        hess = within_sparsity(ca.triu(ca.hessian(sigma * self.f, self.w)[0]), full.sparsity_out(0))
+        return ca.Function("nlp_hess_gn", [self.w, self.p, sigma, lam_g], [hess],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
     # ---- structure ---------------------------------------------------------------
     def kkt_elimination_order(self) -> np.ndarray:
