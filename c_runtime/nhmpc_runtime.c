@@ -124,6 +124,51 @@ static void nhmpc_axpy(int n, double a, const double *restrict x, double *restri
     for (i = 0; i < n; ++i) y[i] += a * x[i];
 }
 
+/* The coefficient of column k of a layer's product: x[k], or (1 - d[k]^2) x[k] for a tangent
+ * (d: the previous layer's activations; tanh' = 1 - tanh^2). */
+#define NHMPC_MLP_COEF(x, d, k) ((d) != NULL ? (1.0 - (d)[k] * (d)[k]) * (x)[k] : (x)[k])
+#define NHMPC_MLP_BLOCK 16 /* most rows per block: their sums stay in registers across the columns of W */
+
+/* Rows i0 .. i0 + nb - 1 of y1 += W c1 and y2 += W c2 (y2 NULL: y1 only); nb a constant where it
+ * is inlined, so the compiler keeps the sums in registers. */
+static void nhmpc_mlp_rows(int nb, int i0, int n, int n_prev, const double *restrict W, const double *x1,
+                           const double *d1, double *restrict y1, const double *x2, const double *d2, double *restrict y2)
+{
+    double s1[NHMPC_MLP_BLOCK], s2[NHMPC_MLP_BLOCK];
+    int k, r;
+    for (r = 0; r < nb; ++r) s1[r] = y1[i0 + r];
+    if (y2 != NULL) {
+        for (r = 0; r < nb; ++r) s2[r] = y2[i0 + r];
+        for (k = 0; k < n_prev; ++k) {
+            const double *Wk = W + k * n + i0, a1 = NHMPC_MLP_COEF(x1, d1, k), a2 = NHMPC_MLP_COEF(x2, d2, k);
+            for (r = 0; r < nb; ++r) {
+                s1[r] += a1 * Wk[r];
+                s2[r] += a2 * Wk[r];
+            }
+        }
+        for (r = 0; r < nb; ++r) y2[i0 + r] = s2[r];
+    } else {
+        for (k = 0; k < n_prev; ++k) {
+            const double *Wk = W + k * n + i0, a1 = NHMPC_MLP_COEF(x1, d1, k);
+            for (r = 0; r < nb; ++r) s1[r] += a1 * Wk[r];
+        }
+    }
+    for (r = 0; r < nb; ++r) y1[i0 + r] = s1[r];
+}
+
+/* y1 += W c1 and y2 += W c2 (W n x n_prev, column-major; c from NHMPC_MLP_COEF), by blocks of
+ * 16, 8, 4 and 1 rows: each y[i] still adds its n_prev terms in the order of k, as n_prev axpys
+ * would (the same bits), with W read once for both outputs and the sums kept out of memory. */
+static void nhmpc_mlp_product(int n, int n_prev, const double *restrict W, const double *x1, const double *d1,
+                              double *restrict y1, const double *x2, const double *d2, double *restrict y2)
+{
+    int i0 = 0;
+    for (; i0 + 16 <= n; i0 += 16) nhmpc_mlp_rows(16, i0, n, n_prev, W, x1, d1, y1, x2, d2, y2);
+    for (; i0 + 8 <= n; i0 += 8) nhmpc_mlp_rows(8, i0, n, n_prev, W, x1, d1, y1, x2, d2, y2);
+    for (; i0 + 4 <= n; i0 += 4) nhmpc_mlp_rows(4, i0, n, n_prev, W, x1, d1, y1, x2, d2, y2);
+    for (; i0 < n; ++i0) nhmpc_mlp_rows(1, i0, n, n_prev, W, x1, d1, y1, x2, d2, y2);
+}
+
 static double nhmpc_dot(int n, const double *restrict x, const double *restrict y)
 {
     int i;
@@ -146,16 +191,16 @@ void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, d
         const double *W = m->W[l - 1];
         double *z = l < L ? next : z_out, *Z = l < L ? next + n : J;
         memcpy(z, m->b[l - 1], sizeof(double) * (size_t)n);
-        for (k = 0; k < n_prev; ++k) nhmpc_axpy(n, h_prev[k], W + k * n, z);
-        for (j = 0; j < n_in; ++j) {
-            double *Zj = Z + j * n;
-            for (i = 0; i < n; ++i) Zj[i] = 0.0;
-            if (l == 1) {
-                nhmpc_axpy(n, 1.0 / m->in_std[j], W + j * n, Zj);
-            } else {
-                for (k = 0; k < n_prev; ++k)
-                    nhmpc_axpy(n, (1.0 - h_prev[k] * h_prev[k]) * Z_prev[k + j * n_prev], W + k * n, Zj);
-            }
+        for (i = 0; i < n * n_in; ++i) Z[i] = 0.0;
+        if (l == 1) {
+            nhmpc_mlp_product(n, n_prev, W, h_prev, NULL, z, NULL, NULL, NULL);
+            for (j = 0; j < n_in; ++j) nhmpc_axpy(n, 1.0 / m->in_std[j], W + j * n, Z + j * n);
+        } else {
+            /* z = b + W h and the tangents Z_j = W diag(1 - h^2) Z_prev_j, two at a time */
+            nhmpc_mlp_product(n, n_prev, W, h_prev, NULL, z, Z_prev, h_prev, Z);
+            for (j = 1; j < n_in; j += 2)
+                nhmpc_mlp_product(n, n_prev, W, Z_prev + j * n_prev, h_prev, Z + j * n, Z_prev + (j + 1) * n_prev, h_prev,
+                                  j + 1 < n_in ? Z + (j + 1) * n : NULL);
         }
         if (l < L) {
             for (i = 0; i < n; ++i) z[i] = tanh(z[i]); /* h_l over z_l */
