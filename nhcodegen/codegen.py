@@ -30,7 +30,11 @@ from . import __version__, options
 from .network import MLP
 from .ocp import IPOPT_INFINITY, OCP, X0_BOUND_TOL, X0_SOLVER_MARGIN
 
-C_FLAGS = ("-O3", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
+# -fno-semantic-interposition: the libraries are position-independent (the Python binding loads
+# them as a shared object), and without it GCC may neither inline nor specialise a call between two
+# exported functions of one file (CasADi's, the MLP kernel's): 8 % of an nh RTI solve (callgrind).
+# No effect on code that is not position-independent (bare metal).
+C_FLAGS = ("-O3", "-fno-semantic-interposition", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic")
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 C_INFINITY = 1e20  # IPOPT treats |bound| >= 1e19 as no bound
 
