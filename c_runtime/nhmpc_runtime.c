@@ -191,12 +191,15 @@ void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, d
         const double *W = m->W[l - 1];
         double *z = l < L ? next : z_out, *Z = l < L ? next + n : J;
         memcpy(z, m->b[l - 1], sizeof(double) * (size_t)n);
-        for (i = 0; i < n * n_in; ++i) Z[i] = 0.0;
-        if (l == 1) {
+        if (J == NULL) { /* the value only: the same bits as with J */
+            nhmpc_mlp_product(n, n_prev, W, h_prev, NULL, z, NULL, NULL, NULL);
+        } else if (l == 1) {
+            for (i = 0; i < n * n_in; ++i) Z[i] = 0.0;
             nhmpc_mlp_product(n, n_prev, W, h_prev, NULL, z, NULL, NULL, NULL);
             for (j = 0; j < n_in; ++j) nhmpc_axpy(n, 1.0 / m->in_std[j], W + j * n, Z + j * n);
         } else {
             /* z = b + W h and the tangents Z_j = W diag(1 - h^2) Z_prev_j, two at a time */
+            for (i = 0; i < n * n_in; ++i) Z[i] = 0.0;
             nhmpc_mlp_product(n, n_prev, W, h_prev, NULL, z, Z_prev, h_prev, Z);
             for (j = 1; j < n_in; j += 2)
                 nhmpc_mlp_product(n, n_prev, W, Z_prev + j * n_prev, h_prev, Z + j * n, Z_prev + (j + 1) * n_prev, h_prev,
@@ -211,7 +214,8 @@ void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, d
     }
     for (i = 0; i < m->dims[L]; ++i) {
         y[i] = m->out_mean[i] + m->out_std[i] * z_out[i];
-        for (j = 0; j < n_in; ++j) J[i + j * m->dims[L]] *= m->out_std[i];
+        if (J != NULL)
+            for (j = 0; j < n_in; ++j) J[i + j * m->dims[L]] *= m->out_std[i];
     }
 }
 

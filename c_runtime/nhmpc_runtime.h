@@ -58,7 +58,8 @@ typedef struct {
 int nhmpc_mlp_work_size(const nhmpc_mlp *m);
 
 /* y = net(x) and its Jacobian J (n_out x n_in, column-major), by forward propagation of the
- * n_in input directions together; keeps the activations and their tangents in work. */
+ * n_in input directions together; keeps the activations and their tangents in work. J NULL: y
+ * only (then the work holds no tangents of x: no nhmpc_mlp_curvature until the next eval). */
 void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, double *work);
 
 /* H = sum_i c_i d2 y_i / dx2 (n_in x n_in, symmetric) at the point of the last
