@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh-prob", type=float, default=0.1,
                    help="probability of a fresh draw after each solve (else the chain continues from x_1): lower "
                         "gives longer chains, more samples near the regulated points")
+    p.add_argument("--reference-prob", type=float, default=0.0,
+                   help="probability that a fresh draw starts near a regulated point, x_ref(p') for another p' in the "
+                        "parameter box (plus 10 %% of the sampling half-width), instead of uniformly in the sampling box: "
+                        "data on the moves between equilibria, such as a setpoint step")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", required=True, help="output .npz file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -175,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem(p, made_for="the data set")
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
     p.add_argument("--seeds", type=int, default=10, help="training runs with different seeds")
+    p.add_argument("--first-seed", type=int, default=0, help="seed of the first run (seeds FIRST .. FIRST + SEEDS - 1): new seeds without repeating earlier ones")
     p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then J)")
     p.add_argument("--epochs", type=int, default=2500, help="training epochs")
     p.add_argument("--hidden", default="32,32,32", help="hidden layer widths, comma separated (tanh)")
@@ -380,7 +385,8 @@ def cmd_datagen(args: argparse.Namespace) -> int:
 
     limits.check("horizon", horizon)  # the problem's defaults too
     limits.check("tail", tail)
-    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob)
+    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob,
+                    args.reference_prob)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
@@ -520,7 +526,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
-                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler)
+                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:
         print(json.dumps(report))
         return 0

@@ -263,13 +263,16 @@ def seed_job(args: tuple[TrainSpec, int]) -> dict[str, Any]:
 
 def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
           workers: int | None = None, progress: bool = True, command: str | None = None,
-          problem: Problem | str | None = None, scheduler: str | None = None) -> dict[str, Any]:
-    """Train ``seeds`` networks on a data set; the problem comes from the data set itself
+          problem: Problem | str | None = None, scheduler: str | None = None, first_seed: int = 0) -> dict[str, Any]:
+    """Train ``seeds`` networks (seeds ``first_seed`` .. ``first_seed + seeds - 1``, so that a
+    later run can add new seeds without repeating the first ones) on a data set; the problem comes from the data set itself
     (``problem``, if given, must be the same one). The seeds run on ``workers`` local processes
     or on the Dask cluster at ``scheduler`` (:mod:`nhcodegen.parallel`)."""
     spec.check()
     if seeds < 1 or not 1 <= keep <= seeds:
         raise NhError(f"seeds {seeds} keep {keep}: need 1 <= keep <= seeds", args_named=("seeds", "keep"))
+    if first_seed < 0:
+        raise NhError(f"first seed {first_seed}: must be >= 0", args_named=("first_seed",))
     data = load_dataset(data_path)
     made_for = data.problem(f"data file {data_path}")
     if problem is not None:
@@ -296,7 +299,7 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     try:
         with open_runner(workers, scheduler) as runner:
             workers = runner.workers
-            results = runner.map(seed_job, [(spec, s) for s in range(seeds)], initializer=init_worker,
+            results = runner.map(seed_job, [(spec, s) for s in range(first_seed, first_seed + seeds)], initializer=init_worker,
                                  initargs=(str(Path(data_path).absolute()),), on_message=show if bar else None)
     except BaseException:
         if created:  # a failed or interrupted run leaves no empty output directory

@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from conftest import REPO, run_cli
+from conftest import REPO, _build, run_cli, shared
 from nhcodegen.errors import NhError, ProblemError
 from nhcodegen.parameters import parse_schedule
 from nhcodegen.problem import Problem, load_problem
@@ -162,6 +162,36 @@ def test_dataset_samples_parameters_over_their_box(tmp_path):
     assert y.shape == (len(X), 6 * 6)
 
 
+def test_reference_starts_lie_near_the_equilibria_of_other_parameters(tmp_path):
+    """datagen's reference_prob: fresh states start near x_ref(p') for a p' of their own (the quadrotor
+    hovering at another altitude), while the OCP's p is drawn as before; 0 keeps the file of before."""
+    from nhcodegen.dataset import REFERENCE_SPREAD, DataSpec, generate, load_dataset
+
+    quad = quad_with_parameters()
+    print(f"seed {SEED}")
+    with pytest.raises(NhError, match="^reference_prob 1.5: must be in"):
+        generate(DataSpec(quad, 4, 6, 0.05, 10, 0, SEED, reference_prob=1.5), tmp_path / "bad.npz", workers=1, progress=False)
+    generate(DataSpec(quad, 4, 6, 0.05, 30, 0, SEED, fresh_prob=0.5, reference_prob=1.0), tmp_path / "r.npz",
+             workers=1, progress=False)
+    data = load_dataset(tmp_path / "r.npz")
+    assert data.meta["reference_prob"] == 1.0
+    X, _ = data.split("train")
+    fresh, P = data.arrays["train_fresh"], data.parameters("train")
+    x0, spread = X[fresh, 0], REFERENCE_SPREAD * quad.sample_halfwidth
+    assert fresh.sum() >= 5
+    # hovering (everything but the altitude within the spread of 0) at an altitude in z_ref's box ...
+    assert (np.abs(np.delete(x0, 1, axis=1)) <= np.delete(spread, 1) + 1e-12).all()
+    assert ((x0[:, 1] >= quad.p_lb[0] - spread[1]) & (x0[:, 1] <= quad.p_ub[0] + spread[1])).all()
+    # ... that is not the setpoint the OCP was solved for
+    assert np.abs(x0[:, 1] - P[fresh, 0]).max() > 2 * spread[1]
+    # without it, the metadata and the file are those of a spec that never heard of it
+    generate(DataSpec(quad, 4, 6, 0.05, 30, 0, SEED, fresh_prob=0.5), tmp_path / "a.npz", workers=1, progress=False)
+    generate(DataSpec(quad, 4, 6, 0.05, 30, 0, SEED, fresh_prob=0.5, reference_prob=0.0), tmp_path / "b.npz",
+             workers=1, progress=False)
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    assert "reference_prob" not in load_dataset(tmp_path / "a.npz").meta
+
+
 @pytest.fixture(scope="module")
 def quad_nh(tmp_path_factory):
     """datagen -> train -> C build of the nh controller for the two-parameter quadrotor (small)."""
@@ -303,3 +333,22 @@ def test_mass_network_generalises_over_its_box():
     s = loop.summary()
     assert s["feasible"] and s["stabilised"] and s["bounds_respected"], s
     assert loop.parameters[0, 0] == 0.05 and loop.parameters[-1, 0] == 0.2
+
+
+MASS = REPO / "examples" / "models" / "pendulum_mass.py"
+
+
+def test_mass_network_in_c_equals_python_when_the_mass_changes(tmp_path_factory):
+    """The pole-mass example through the generated C (its shipped network, no --model): the header
+    names m_pole and its box, and with the mass jumping from the lightest to the heaviest in the box
+    at t = 0.3 s of a warm-started swing-up, C equals Python (verify's lockstep and closed loops)."""
+    from nhcodegen.verify import verify
+
+    args = ("--problem", MASS)
+    build_dir = shared(tmp_path_factory, "mass_nh_build", _build(*args), *args)
+    header = (build_dir / "nhmpc.h").read_text()
+    assert "#define NHMPC_NP 1" in header and "#define NHMPC_P_LB { 0.05 }" in header and "#define NHMPC_P_UB { 0.2 }" in header
+    r = verify(build_dir, steps=30, param="m_pole=0.05@0,m_pole=0.2@0.3")
+    assert [(e["time"], e["value"]) for e in r["parameter_schedule"]] == [(0.0, 0.05), (0.3, 0.2)]
+    assert r["passed"], r["failed_checks"]
+    assert r["solved_fraction"] == 1.0 and r["max_u0_diff"] < 1e-6 and r["cost_rel_diff"] < 1e-6
