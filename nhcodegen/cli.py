@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
     p.add_argument("--seeds", type=int, default=10, help="training runs with different seeds")
     p.add_argument("--first-seed", type=int, default=0, help="seed of the first run (seeds FIRST .. FIRST + SEEDS - 1): new seeds without repeating earlier ones")
-    p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then J)")
+    p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then ending at the regulated point, then J)")
     p.add_argument("--epochs", type=int, default=2500, help="training epochs")
     p.add_argument("--hidden", default="32,32,32", help="hidden layer widths, comma separated (tanh)")
     p.add_argument("--batch-size", type=int, default=512, help="mini-batch size")

@@ -184,7 +184,8 @@ def parameter_box_metrics(problem: Problem, P: np.ndarray, y: np.ndarray, pred: 
 
 
 def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: int) -> dict[str, Any]:
-    """Closed-loop result used to rank seeds: feasible first, then longer survival, then J."""
+    """Closed-loop result used to rank seeds: feasible first, then longer survival, then ending
+    at the regulated point, then J."""
     from .controllers import ImitationController, PythonMPC
     from .ocp import OCP, OCPSpec
     from .simulate import run_closed_loop
@@ -203,7 +204,12 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
 
 
 def rank_key(closed_loop: dict[str, Any]) -> tuple:
-    return (not closed_loop["feasible"], -closed_loop["steps_taken"], closed_loop["cost"])
+    """A loop that ends away from the regulated point (the summary's ``stabilised``) ranks after
+    one that reaches it, whatever its J: a low J can come from stopping short of a setpoint step."""
+    from .simulate import STABILISED_TOL
+
+    reached = closed_loop.get("final_state_norm", 0.0) < STABILISED_TOL  # records from before carry no norm
+    return (not closed_loop["feasible"], -closed_loop["steps_taken"], not reached, closed_loop["cost"])
 
 
 _W: dict[str, Any] = {}

@@ -60,6 +60,10 @@ def test_rank_feasible_before_failed():
     failed_early = {"feasible": False, "steps_taken": 10, "cost": 50.0}
     failed_late = {"feasible": False, "steps_taken": 200, "cost": 250.0}
     assert sorted([failed_early, feasible, failed_late], key=rank_key) == [feasible, failed_late, failed_early]
+    # among feasible loops, one that ends at the regulated point first, even at a higher J
+    short = {"feasible": True, "steps_taken": 250, "cost": 280.0, "final_state_norm": 0.06}
+    there = {"feasible": True, "steps_taken": 250, "cost": 300.0, "final_state_norm": 0.01}
+    assert sorted([short, there, failed_late], key=rank_key) == [there, short, failed_late]
 
 
 @pytest.mark.parametrize("controller, kind", [("nh", "state"), ("nh-nobounds", "state"), ("cost", "cost"), ("imitation", "imitation")])
