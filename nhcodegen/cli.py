@@ -97,8 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "gives longer chains, more samples near the regulated points")
     p.add_argument("--reference-prob", type=float, default=0.0,
                    help="probability that a fresh draw starts near a regulated point, x_ref(p') for another p' in the "
-                        "parameter box (plus 10 %% of the sampling half-width), instead of uniformly in the sampling box: "
+                        "parameter box (plus a perturbation, --reference-spread), instead of uniformly in the sampling box: "
                         "data on the moves between equilibria, such as a setpoint step")
+    p.add_argument("--reference-spread", type=float, default=0.1,
+                   help="half-width of the uniform perturbation of a start near a regulated point, as a fraction of the "
+                        "sampling half-width")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", required=True, help="output .npz file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -386,7 +389,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     limits.check("horizon", horizon)  # the problem's defaults too
     limits.check("tail", tail)
     spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob,
-                    args.reference_prob)
+                    args.reference_prob, args.reference_spread)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)

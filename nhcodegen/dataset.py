@@ -7,10 +7,12 @@ is followed by a fresh draw. A problem with run-time parameters draws them unifo
 their box with every fresh state and keeps them along the chain (stored as ``P``).
 With ``reference_prob`` > 0 a fresh state is, with that probability, drawn near a regulated
 point instead: x_ref(p') for another p' uniform in the parameter box (the constant x_ref
-without parameters), plus a uniform perturbation of ``REFERENCE_SPREAD`` times the sampling
-half-width, clipped to the state box. The chains from such starts are the moves between two
-equilibria (a setpoint step with the pole already upright), which uniform draws in the
-sampling box rarely reach. The work is split into independent chains, each with its
+without parameters), plus a uniform perturbation of ``reference_spread`` (default
+``REFERENCE_SPREAD``) times the sampling half-width, clipped to the state box. The chains from
+such starts are the moves between two equilibria (a setpoint step with the pole already
+upright), which uniform draws in the sampling box rarely reach.
+
+The work is split into independent chains, each with its
 own child of one ``numpy.random.SeedSequence``: the chain count is fixed by the data
 size, not by the number of workers, so the same seed gives the same file on any machine
 with any ``--workers``.
@@ -51,13 +53,14 @@ class DataSpec:
     seed: int
     fresh_prob: float = 0.1
     reference_prob: float = 0.0
+    reference_spread: float = REFERENCE_SPREAD
 
     def settings(self) -> dict[str, Any]:
         """JSON-ready fields; the problem recorded by name or absolute model path (reference_prob
-        only when used: a data set made without it keeps the metadata of before)."""
+        and reference_spread only when used: a data set made without them keeps the metadata of before)."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         if not self.reference_prob:
-            del fields["reference_prob"]
+            del fields["reference_prob"], fields["reference_spread"]
         return {**fields, "problem": problem_label(self.problem)}
 
     def check(self, problem: Problem) -> None:
@@ -70,6 +73,9 @@ class DataSpec:
             raise NhError(f"fresh_prob {self.fresh_prob}: must be in [0, 1]", args_named=("fresh_prob",))
         if not 0.0 <= self.reference_prob <= 1.0:
             raise NhError(f"reference_prob {self.reference_prob}: must be in [0, 1]", args_named=("reference_prob",))
+        if not 0.0 <= self.reference_spread <= 1.0:
+            raise NhError(f"reference_spread {self.reference_spread}: must be in [0, 1] (a fraction of the sampling half-width)",
+                          args_named=("reference_spread",))
         half_width = (problem.x_ub - problem.x_lb) / 2
         if not np.isfinite(self.gamma) or self.gamma < 0 or (self.gamma >= half_width).any():
             i = int(np.argmin(half_width))
@@ -148,13 +154,13 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(spec: DataSpec, problem: Problem, engine_build: str | None, queue) -> None:
     engine = CEngine(engine_build) if engine_build else PythonEngine(spec, problem)
     _WORKER.update(problem=problem, engine=engine, queue=queue, fresh_prob=spec.fresh_prob,
-                   reference_prob=spec.reference_prob)
+                   reference_prob=spec.reference_prob, reference_spread=spec.reference_spread)
 
 
 def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.ndarray]:
     n, seed_seq, chain_id = args
-    problem, engine, queue, fresh_prob, reference_prob = (
-        _WORKER[k] for k in ("problem", "engine", "queue", "fresh_prob", "reference_prob"))
+    problem, engine, queue, fresh_prob, reference_prob, reference_spread = (
+        _WORKER[k] for k in ("problem", "engine", "queue", "fresh_prob", "reference_prob", "reference_spread"))
     rng = np.random.default_rng(seed_seq)
     lo = problem.sample_center - problem.sample_halfwidth
     hi = problem.sample_center + problem.sample_halfwidth
@@ -165,7 +171,7 @@ def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.nd
         # parameters, or with reference_prob 0, the random stream is the one of before)
         if reference_prob and rng.uniform() < reference_prob:
             x_ref = problem.reference_at(rng.uniform(problem.p_lb, problem.p_ub) if problem.n_p else None)[0]
-            spread = REFERENCE_SPREAD * problem.sample_halfwidth
+            spread = reference_spread * problem.sample_halfwidth
             x = np.clip(x_ref + rng.uniform(-spread, spread), problem.x_lb, problem.x_ub)
         else:
             x = rng.uniform(lo, hi)

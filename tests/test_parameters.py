@@ -169,12 +169,14 @@ def test_reference_starts_lie_near_the_equilibria_of_other_parameters(tmp_path):
 
     quad = quad_with_parameters()
     print(f"seed {SEED}")
-    with pytest.raises(NhError, match="^reference_prob 1.5: must be in"):
-        generate(DataSpec(quad, 4, 6, 0.05, 10, 0, SEED, reference_prob=1.5), tmp_path / "bad.npz", workers=1, progress=False)
+    for bad, fragment in (({"reference_prob": 1.5}, "^reference_prob 1.5: must be in"),
+                          ({"reference_prob": 0.5, "reference_spread": -0.1}, "^reference_spread -0.1: must be in")):
+        with pytest.raises(NhError, match=fragment):
+            generate(DataSpec(quad, 4, 6, 0.05, 10, 0, SEED, **bad), tmp_path / "bad.npz", workers=1, progress=False)
     generate(DataSpec(quad, 4, 6, 0.05, 30, 0, SEED, fresh_prob=0.5, reference_prob=1.0), tmp_path / "r.npz",
              workers=1, progress=False)
     data = load_dataset(tmp_path / "r.npz")
-    assert data.meta["reference_prob"] == 1.0
+    assert data.meta["reference_prob"] == 1.0 and data.meta["reference_spread"] == REFERENCE_SPREAD
     X, _ = data.split("train")
     fresh, P = data.arrays["train_fresh"], data.parameters("train")
     x0, spread = X[fresh, 0], REFERENCE_SPREAD * quad.sample_halfwidth
@@ -189,7 +191,7 @@ def test_reference_starts_lie_near_the_equilibria_of_other_parameters(tmp_path):
     generate(DataSpec(quad, 4, 6, 0.05, 30, 0, SEED, fresh_prob=0.5, reference_prob=0.0), tmp_path / "b.npz",
              workers=1, progress=False)
     assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
-    assert "reference_prob" not in load_dataset(tmp_path / "a.npz").meta
+    assert "reference_prob" not in load_dataset(tmp_path / "a.npz").meta and "reference_spread" not in load_dataset(tmp_path / "a.npz").meta
 
 
 @pytest.fixture(scope="module")
