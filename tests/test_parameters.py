@@ -282,7 +282,7 @@ def test_cli_param_on_simulate_and_robustness(setpoint, tmp_path):
 
 
 SHIPPED_SETPOINT = REPO / "nhcodegen" / "data" / "pendulum_setpoint_state_8_22.npz"
-CART_TOL = 0.03  # m, at t = 6 s (see the test's docstring)
+CART_TOL = 0.02  # m, at t = 6 s: the example's acceptance criterion
 
 
 @pytest.fixture(scope="module")
@@ -295,10 +295,9 @@ def setpoint_nh_build(tmp_path_factory):
 
 def test_setpoint_step_response_of_the_shipped_network(setpoint, setpoint_nh_build, tmp_path):
     """Swing-up from hanging, then p_ref 0 -> 0.5 m at t = 3 s: at t = 6 s the pole is upright
-    (|theta| < 0.05) and the cart near 0.5 m, in Python and in C (through the CLI, with its plot),
-    and J is within 5 % of the N = 30 baseline's on the same schedule. The cart tolerance is
-    CART_TOL: the shipped network overshoots by 0.029 m at 6 s (0.02 m was the goal; it settles
-    at 0.5017 m by t = 8 s, docs/parameters.md)."""
+    (|theta| < 0.05) and the cart within CART_TOL = 0.02 m of 0.5 m, in Python and in C (through
+    the CLI, with its plot), and J is within 5 % of the N = 30 baseline's on the same schedule
+    (the shipped network: cart at 0.5112 m, J 3.3 % below the baseline's, docs/parameters.md)."""
     from nhcodegen.controllers import PythonMPC, make_python_controller
     from nhcodegen.network import load_network
     from nhcodegen.ocp import OCP, OCPSpec
