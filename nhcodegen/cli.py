@@ -95,6 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh-prob", type=float, default=0.1,
                    help="probability of a fresh draw after each solve (else the chain continues from x_1): lower "
                         "gives longer chains, more samples near the regulated points")
+    p.add_argument("--reference-prob", type=float, default=0.0,
+                   help="probability that a fresh draw starts near a regulated point, x_ref(p') for another p' in the "
+                        "parameter box (plus a perturbation, --reference-spread), instead of uniformly in the sampling box: "
+                        "data on the moves between equilibria, such as a setpoint step")
+    p.add_argument("--reference-spread", type=float, default=0.1,
+                   help="half-width of the uniform perturbation of a start near a regulated point, as a fraction of the "
+                        "sampling half-width")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", required=True, help="output .npz file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -175,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem(p, made_for="the data set")
     p.add_argument("--kind", default="state", choices=("state", "cost", "imitation"), help="which network")
     p.add_argument("--seeds", type=int, default=10, help="training runs with different seeds")
-    p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then J)")
+    p.add_argument("--first-seed", type=int, default=0, help="seed of the first run (seeds FIRST .. FIRST + SEEDS - 1): new seeds without repeating earlier ones")
+    p.add_argument("--keep", type=int, default=5, help="seeds kept, ranked by closed loop (feasible first, then ending at the regulated point, then J)")
     p.add_argument("--epochs", type=int, default=2500, help="training epochs")
     p.add_argument("--hidden", default="32,32,32", help="hidden layer widths, comma separated (tanh)")
     p.add_argument("--batch-size", type=int, default=512, help="mini-batch size")
@@ -376,7 +384,8 @@ def cmd_datagen(args: argparse.Namespace) -> int:
 
     limits.check("horizon", horizon)  # the problem's defaults too
     limits.check("tail", tail)
-    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob)
+    spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob,
+                    args.reference_prob, args.reference_spread)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
@@ -516,7 +525,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
-                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler)
+                   progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:
         print(json.dumps(report))
         return 0

@@ -184,7 +184,8 @@ def parameter_box_metrics(problem: Problem, P: np.ndarray, y: np.ndarray, pred: 
 
 
 def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: int) -> dict[str, Any]:
-    """Closed-loop result used to rank seeds: feasible first, then longer survival, then J."""
+    """Closed-loop result used to rank seeds: feasible first, then longer survival, then ending
+    at the regulated point, then J."""
     from .controllers import ImitationController, PythonMPC
     from .ocp import OCP, OCPSpec
     from .simulate import run_closed_loop
@@ -203,7 +204,12 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
 
 
 def rank_key(closed_loop: dict[str, Any]) -> tuple:
-    return (not closed_loop["feasible"], -closed_loop["steps_taken"], closed_loop["cost"])
+    """A loop that ends away from the regulated point (the summary's ``stabilised``) ranks after
+    one that reaches it, whatever its J: a low J can come from stopping short of a setpoint step."""
+    from .simulate import STABILISED_TOL
+
+    reached = closed_loop.get("final_state_norm", 0.0) < STABILISED_TOL  # records from before carry no norm
+    return (not closed_loop["feasible"], -closed_loop["steps_taken"], not reached, closed_loop["cost"])
 
 
 _W: dict[str, Any] = {}
@@ -263,13 +269,16 @@ def seed_job(args: tuple[TrainSpec, int]) -> dict[str, Any]:
 
 def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_dir: str | Path,
           workers: int | None = None, progress: bool = True, command: str | None = None,
-          problem: Problem | str | None = None, scheduler: str | None = None) -> dict[str, Any]:
-    """Train ``seeds`` networks on a data set; the problem comes from the data set itself
+          problem: Problem | str | None = None, scheduler: str | None = None, first_seed: int = 0) -> dict[str, Any]:
+    """Train ``seeds`` networks (seeds ``first_seed`` .. ``first_seed + seeds - 1``, so that a
+    later run can add new seeds without repeating the first ones) on a data set; the problem comes from the data set itself
     (``problem``, if given, must be the same one). The seeds run on ``workers`` local processes
     or on the Dask cluster at ``scheduler`` (:mod:`nhcodegen.parallel`)."""
     spec.check()
     if seeds < 1 or not 1 <= keep <= seeds:
         raise NhError(f"seeds {seeds} keep {keep}: need 1 <= keep <= seeds", args_named=("seeds", "keep"))
+    if first_seed < 0:
+        raise NhError(f"first seed {first_seed}: must be >= 0", args_named=("first_seed",))
     data = load_dataset(data_path)
     made_for = data.problem(f"data file {data_path}")
     if problem is not None:
@@ -296,7 +305,7 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     try:
         with open_runner(workers, scheduler) as runner:
             workers = runner.workers
-            results = runner.map(seed_job, [(spec, s) for s in range(seeds)], initializer=init_worker,
+            results = runner.map(seed_job, [(spec, s) for s in range(first_seed, first_seed + seeds)], initializer=init_worker,
                                  initargs=(str(Path(data_path).absolute()),), on_message=show if bar else None)
     except BaseException:
         if created:  # a failed or interrupted run leaves no empty output directory
