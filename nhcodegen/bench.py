@@ -360,7 +360,7 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             "worst_cpu_overrun_ms": float((cpu - time_limit).max() * 1e3),
             "gap_ms": {"median": float(np.median(gap) * 1e3), "p99_9": float(np.percentile(gap, 99.9) * 1e3), "max": float(gap.max() * 1e3)},
             "past_limit": int((late > 0).sum()), "within_bound": int((wall <= time_limit + 2 * gap + 1e-9).sum()),
-            "switched_out": int(switched.sum()), "unswitched": _unswitched(late[~switched], gap[~switched]),
+            "switched_out": int(switched.sum()), "unswitched": _unswitched(late[~switched], gap[~switched], wall[~switched]),
             "machine_stall": _stalls(probe[~probe_switched])}
 
 
@@ -372,13 +372,16 @@ def _context_switches() -> int:
     return usage.ru_nvcsw + usage.ru_nivcsw
 
 
-def _unswitched(late: np.ndarray, gap: np.ndarray) -> dict[str, Any]:
-    """The solves that kept the processor, as far as the guest's scheduler knows."""
+def _unswitched(late: np.ndarray, gap: np.ndarray, wall: np.ndarray) -> dict[str, Any]:
+    """The solves that kept the processor, as far as the guest's scheduler knows; how often they
+    ran more than 1 ms past the limit, per second of solving, compares with the machine stalls
+    of the unit of work per second of it."""
     if late.size == 0:
         return {"solves": 0}
     worst = int(np.argmax(late))
     return {"solves": int(late.size), "worst_overrun_ms": float(late[worst] * 1e3), "gap_at_worst_ms": float(gap[worst] * 1e3),
-            "overrun_p99_9_ms": float(np.percentile(late, 99.9) * 1e3),
+            "overrun_p99_9_ms": float(np.percentile(late, 99.9) * 1e3), "over_1ms": int((late > 1e-3).sum()),
+            "solves_seconds": float(wall.sum()),
             "gap_p99_9_ms": float(np.percentile(gap, 99.9) * 1e3), "gap_max_ms": float(gap.max() * 1e3)}
 
 
@@ -417,6 +420,7 @@ def _format_unswitched(r: dict[str, Any]) -> str:
         return f"every solve was switched out at least once ({r['switched_out']})"
     return (f"{r['switched_out']} solves switched out by the scheduler; the other {u['solves']}: worst overrun "
             f"{u['worst_overrun_ms']:.2f} ms (its gap {u['gap_at_worst_ms']:.2f} ms), overrun p99.9 {u['overrun_p99_9_ms']:.2f} ms, "
+            f"{u['over_1ms']} over 1 ms past the limit in {u['solves_seconds']:.1f} s of solving, "
             f"gap p99.9 {u['gap_p99_9_ms']:.3f} ms, max {u['gap_max_ms']:.3f} ms")
 
 

@@ -87,6 +87,6 @@ def test_time_limit_study_sets_apart_the_solves_switched_out(time_limit_dir, mon
 def test_time_limit_figures_when_every_solve_was_switched_out():
     from nhcodegen import bench
     empty = np.array([])
-    assert bench._unswitched(empty, empty) == {"solves": 0} and bench._stalls(empty) == {"units": 0}
+    assert bench._unswitched(empty, empty, empty) == {"solves": 0} and bench._stalls(empty) == {"units": 0}
     assert "every solve was switched out" in bench._format_unswitched({"unswitched": {"solves": 0}, "switched_out": 7})
     assert "no unit of work ran without a context switch" in bench._format_stalls({"units": 0})
