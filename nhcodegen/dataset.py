@@ -55,13 +55,18 @@ class DataSpec:
     reference_prob: float = 0.0
     reference_spread: float = REFERENCE_SPREAD
 
-    def settings(self) -> dict[str, Any]:
-        """JSON-ready fields; the problem recorded by name or absolute model path (reference_prob
-        and reference_spread only when used: a data set made without them keeps the metadata of before)."""
+    def recorded(self) -> dict[str, Any]:
+        """The fields a data set's metadata records (reference_prob and reference_spread only when
+        used: a data set made without them keeps the metadata of before); a prior data set matches
+        a spec when its metadata has these values."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         if not self.reference_prob:
             del fields["reference_prob"], fields["reference_spread"]
-        return {**fields, "problem": problem_label(self.problem)}
+        return fields
+
+    def settings(self) -> dict[str, Any]:
+        """JSON-ready fields; the problem recorded by name or absolute model path."""
+        return {**self.recorded(), "problem": problem_label(self.problem)}
 
     def check(self, problem: Problem) -> None:
         if self.horizon < 1 or self.tail < 1:

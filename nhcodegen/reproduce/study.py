@@ -273,7 +273,7 @@ class Study:
 
         return (meta.get("format") == FORMAT and meta.get("format_version") == FORMAT_VERSION
                 and meta.get("problem_digest") == self.problem.digest()
-                and all(meta.get(k) == v for k, v in dataclasses.asdict(spec).items()))
+                and all(meta.get(k) == v for k, v in spec.recorded().items()))
 
     def _find_prior_data(self, spec) -> Path | None:
         for d in self.reuse:
