@@ -494,18 +494,26 @@ double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0
 // leaves them out.
 namespace {
 
-Ipopt::Number ipopt_own_time(const char *symbol) {
+using TimeFunction = Ipopt::Number (*)();
+
+// IPOPT's own definition of a timer, looked up once (nullptr if there is none to forward to)
+TimeFunction ipopt_own(const char *symbol) {
     void *found = dlsym(RTLD_NEXT, symbol);
-    if (found == nullptr) return 0.0;
-    Ipopt::Number (*own)() = nullptr;
-    std::memcpy(&own, &found, sizeof own);  // an object pointer to a function pointer, as POSIX allows
-    return own();
+    TimeFunction own = nullptr;
+    if (found != nullptr) std::memcpy(&own, &found, sizeof own);  // object to function pointer, as POSIX allows
+    return own;
 }
 
 }  // namespace
 
 namespace Ipopt {
-__attribute__((weak)) Number CpuTime() { return inside_nhmpc_solve ? 0.0 : ipopt_own_time("_ZN5Ipopt7CpuTimeEv"); }
-__attribute__((weak)) Number SysTime() { return inside_nhmpc_solve ? 0.0 : ipopt_own_time("_ZN5Ipopt7SysTimeEv"); }
+__attribute__((weak)) Number CpuTime() {
+    static const TimeFunction own = ipopt_own("_ZN5Ipopt7CpuTimeEv");
+    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+}
+__attribute__((weak)) Number SysTime() {
+    static const TimeFunction own = ipopt_own("_ZN5Ipopt7SysTimeEv");
+    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+}
 }  // namespace Ipopt
 #endif
