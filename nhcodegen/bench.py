@@ -335,16 +335,16 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
             if i % 50 == 0:
                 c.reset()
             x = rng.uniform(problem.x_lb, problem.x_ub)
-            before = _context_switches()
+            before = thread_context_switches()
             t_cpu = time.thread_time()
             _, info = c(x)
             cpu[i] = time.thread_time() - t_cpu
-            after = _context_switches()
+            after = thread_context_switches()
             wall[i], gap[i], switched[i] = info.solve_time, c.time_check_gap(), after != before
             t_probe = time.perf_counter()
             sum(range(PROBE_LENGTH))
             probe[i] = time.perf_counter() - t_probe
-            probe_switched[i] = _context_switches() != after
+            probe_switched[i] = thread_context_switches() != after
             statuses[info.status] = statuses.get(info.status, 0) + 1
             if progress and (i + 1) % report_every == 0:
                 print(f"bench: time limit {i + 1}/{starts}", flush=True)
@@ -367,7 +367,8 @@ def time_limit_study(out_dir: str | Path, time_limit: float, starts: int, seed: 
 PROBE_LENGTH = 20000  # sum(range(n)) runs in C: a fixed unit of work of about 0.2 ms
 
 
-def _context_switches() -> int:
+def thread_context_switches() -> int:
+    """Voluntary plus involuntary context switches of the calling thread so far."""
     usage = resource.getrusage(resource.RUSAGE_THREAD)
     return usage.ru_nvcsw + usage.ru_nivcsw
 

@@ -22,12 +22,12 @@ the solve) are left out of the ranking, and a replay that was switched out is ma
 
 import argparse
 import gc
-import resource
 import sys
 import time
 
 import numpy as np
 
+from nhcodegen.bench import thread_context_switches
 from nhcodegen.bind import CController
 
 LIMIT, REPORT_ABOVE, BLOCK = 0.005, 0.0075, 50
@@ -38,19 +38,14 @@ def states(p, starts: int) -> np.ndarray:
     return np.array([rng.uniform(p.x_lb, p.x_ub) for _ in range(starts)])
 
 
-def context_switches() -> int:
-    usage = resource.getrusage(resource.RUSAGE_THREAD)
-    return usage.ru_nvcsw + usage.ru_nivcsw
-
-
 def run_block(c: CController, xs: np.ndarray, upto: int) -> tuple[float, int]:
     """Reset, solve the block of ``upto`` up to it; its longest stretch and context switches."""
     c.reset()
     for i in range(upto - upto % BLOCK, upto):
         c(xs[i])
-    switches = context_switches()
+    switches = thread_context_switches()
     c(xs[upto])
-    return c.time_check_gap(), context_switches() - switches
+    return c.time_check_gap(), thread_context_switches() - switches
 
 
 def hunt(c: CController, xs: np.ndarray) -> int:
@@ -76,9 +71,9 @@ def replay(c: CController, xs: np.ndarray, worst: int) -> int:
     for i, x in enumerate(xs):
         if i % BLOCK == 0:
             c.reset()
-        before = context_switches()
+        before = thread_context_switches()
         _, info = c(x)
-        gaps[i], switches[i], iterations[i] = c.time_check_gap(), context_switches() - before, info.iterations
+        gaps[i], switches[i], iterations[i] = c.time_check_gap(), thread_context_switches() - before, info.iterations
         if (i + 1) % max(1, len(xs) // 10) == 0:
             print(f"pass: {i + 1}/{len(xs)}", flush=True)
     print(f"pass over {len(xs)} solves without a time limit: longest stretch median {np.median(gaps) * 1e3:.3f} ms, "

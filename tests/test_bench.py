@@ -76,7 +76,7 @@ def test_time_limit_study_sets_apart_the_solves_switched_out(time_limit_dir, mon
         after = base + (1 if i % 4 == 1 else 0)
         counts += [base, after, after + (1 if i % 5 == 2 else 0)]
     sequence = iter(counts)
-    monkeypatch.setattr(bench, "_context_switches", lambda: next(sequence))
+    monkeypatch.setattr(bench, "thread_context_switches", lambda: next(sequence))
     r = bench.time_limit_study(time_limit_dir, 0.002, 40, seed=3, controller="baseline", progress=False)
     assert r["switched_out"] == 10 and r["unswitched"]["solves"] == 30
     assert r["machine_stall"]["units"] == 32 and r["machine_stall"]["unit_min_us"] > 0
