@@ -62,6 +62,8 @@ def _add_controller(p: argparse.ArgumentParser, *, default: str, choices) -> Non
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .dataset import OFFPATH_SPREAD, REFERENCE_SPREAD
+
     fmt = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="nhcodegen", description="Neural Horizon MPC: define in Python, generate C.", formatter_class=fmt)
     from . import __version__
@@ -99,9 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="probability that a fresh draw starts near a regulated point, x_ref(p') for another p' in the "
                         "parameter box (plus a perturbation, --reference-spread), instead of uniformly in the sampling box: "
                         "data on the moves between equilibria, such as a setpoint step")
-    p.add_argument("--reference-spread", type=float, default=0.1,
+    p.add_argument("--reference-spread", type=float, default=REFERENCE_SPREAD,
                    help="half-width of the uniform perturbation of a start near a regulated point, as a fraction of the "
                         "sampling half-width")
+    p.add_argument("--offpath-ratio", type=float, default=0.0,
+                   help="off-path samples per sample of each split: states x_M of the samples moved by a random "
+                        "perturbation, each labelled by the tail problem solved from it (the optimiser of the "
+                        "controller explores x_M beside the optimal paths; the network must be right there too)")
+    p.add_argument("--offpath-spread", default=",".join(f"{s:g}" for s in OFFPATH_SPREAD),
+                   help="comma-separated half-widths of the off-path perturbations, as fractions of the sampling "
+                        "half-width; each state draws one")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", required=True, help="output .npz file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -384,8 +393,12 @@ def cmd_datagen(args: argparse.Namespace) -> int:
 
     limits.check("horizon", horizon)  # the problem's defaults too
     limits.check("tail", tail)
+    try:
+        spread = tuple(float(v) for v in args.offpath_spread.split(","))
+    except ValueError:
+        raise NhError(f"--offpath-spread {args.offpath_spread}: give comma-separated numbers, e.g. 0.05,0.15,0.3") from None
     spec = DataSpec(problem, horizon, tail, args.gamma, args.samples, args.val, args.seed, args.fresh_prob,
-                    args.reference_prob, args.reference_spread)
+                    args.reference_prob, args.reference_spread, args.offpath_ratio, spread)
     if args.workers is not None and args.workers < 1:
         raise NhError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.output)
@@ -397,6 +410,9 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         print(f"wrote {out}: {spec.samples} training + {spec.val} validation samples of {problem.name} (M = {horizon}, tail {tail}) "
               f"in {result['seconds']:.1f} s "
               f"({result['failures']} failed solves redrawn, {result['chains']} chains)")
+        if spec.offpath_ratio:
+            print(f"off-path: {result['offpath_samples']} states beside the paths labelled by the tail problem "
+                  f"({result['offpath_failures']} failed solves dropped)")
         print(f"verified: every tail state lies in the box tightened by gamma = {spec.gamma} "
               f"(worst excess {result['max_tail_excess_over_tightened_box']:.2e}, tolerance 1e-6)")
         print(f"content hash {result['content_hash']}")

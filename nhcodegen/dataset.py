@@ -12,6 +12,17 @@ without parameters), plus a uniform perturbation of ``reference_spread`` (defaul
 such starts are the moves between two equilibria (a setpoint step with the pole already
 upright), which uniform draws in the sampling box rarely reach.
 
+Off-path samples (``offpath_ratio`` > 0): the controller's optimiser moves x_M to wherever
+the network promises a cheap tail, not only along the optimal paths the chains follow, so a
+network fitted on those paths alone is wrong, with wrong gradients, just beside them. By the
+principle of optimality the tail of the optimum from x_0 is the optimum of the tail problem
+(N - M stages, all tightened) from its x_M, so any state can be labelled: each split gains
+``offpath_ratio`` times its size of states x_M of its own samples moved by a uniform
+perturbation (its half-width, drawn per state from ``offpath_spread``, a fraction of the
+sampling half-width), each labelled by the tail problem solved from it (failed solves are
+dropped, not redrawn). They are stored apart (``{split}_offpath_*``) with the sample each
+came from.
+
 The work is split into independent chains, each with its
 own child of one ``numpy.random.SeedSequence``: the chain count is fixed by the data
 size, not by the number of workers, so the same seed gives the same file on any machine
@@ -40,6 +51,7 @@ FORMAT_VERSION = 2  # 2: the problem description travels in the metadata
 SAMPLES_PER_CHAIN = 500
 TIGHTENING_TOLERANCE = 1e-6  # IPOPT relaxes bounds by bound_relax_factor (1e-8, relative)
 REFERENCE_SPREAD = 0.1  # of the sampling half-width: the perturbation of a start near a regulated point
+OFFPATH_SPREAD = (0.05, 0.15, 0.3, 0.6)  # of the sampling half-width: perturbations of x_M for off-path samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +66,20 @@ class DataSpec:
     fresh_prob: float = 0.1
     reference_prob: float = 0.0
     reference_spread: float = REFERENCE_SPREAD
+    offpath_ratio: float = 0.0
+    offpath_spread: tuple[float, ...] = OFFPATH_SPREAD
 
     def recorded(self) -> dict[str, Any]:
-        """The fields a data set's metadata records (reference_prob and reference_spread only when
+        """The fields a data set's metadata records (the reference and off-path fields only when
         used: a data set made without them keeps the metadata of before); a prior data set matches
         a spec when its metadata has these values."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         if not self.reference_prob:
             del fields["reference_prob"], fields["reference_spread"]
+        if not self.offpath_ratio:
+            del fields["offpath_ratio"], fields["offpath_spread"]
+        else:
+            fields["offpath_spread"] = list(self.offpath_spread)  # as JSON gives it back
         return fields
 
     def settings(self) -> dict[str, Any]:
@@ -81,6 +99,12 @@ class DataSpec:
         if not 0.0 <= self.reference_spread <= 1.0:
             raise NhError(f"reference_spread {self.reference_spread}: must be in [0, 1] (a fraction of the sampling half-width)",
                           args_named=("reference_spread",))
+        if not (np.isfinite(self.offpath_ratio) and 0.0 <= self.offpath_ratio <= 10.0):
+            raise NhError(f"offpath_ratio {self.offpath_ratio}: must be in [0, 10] (off-path samples per sample of each split)",
+                          args_named=("offpath_ratio",))
+        if not self.offpath_spread or not all(np.isfinite(s) and 0.0 < s <= 1.0 for s in self.offpath_spread):
+            raise NhError(f"offpath_spread {list(self.offpath_spread)}: give one or more fractions of the sampling half-width "
+                          "in (0, 1]", args_named=("offpath_spread",))
         half_width = (problem.x_ub - problem.x_lb) / 2
         if not np.isfinite(self.gamma) or self.gamma < 0 or (self.gamma >= half_width).any():
             i = int(np.argmin(half_width))
@@ -211,6 +235,76 @@ def _run_chain(args: tuple[int, np.random.SeedSequence, int]) -> dict[str, np.nd
     return out
 
 
+def _run_offpath(args: tuple[np.ndarray, np.ndarray | None]) -> dict[str, np.ndarray]:
+    """Label each state with the tail problem solved from it (a cold start: no chain)."""
+    states, params = args
+    engine, queue = _WORKER["engine"], _WORKER["queue"]
+    X, U, keep, iters = [], [], [], []
+    for i, x in enumerate(states):
+        tail, inputs, info = engine.solve(x, True, None if params is None else params[i])
+        if info.success:
+            X.append(tail)
+            U.append(inputs)
+            keep.append(i)
+            iters.append(info.iterations)
+        if queue is not None:
+            queue.put(1)
+    return {"X": X, "U": U, "kept": np.array(keep, dtype=np.int64), "iterations": np.array(iters, dtype=np.int64)}
+
+
+def _offpath_draws(spec: DataSpec, problem: Problem, data: dict[str, np.ndarray], seq: np.random.SeedSequence):
+    """The off-path states of one split: sources, perturbation half-widths, perturbed states."""
+    rng = np.random.default_rng(seq)
+    n = len(data["X"])
+    k = int(round(spec.offpath_ratio * n))
+    source = rng.integers(0, n, size=k)
+    spread = np.asarray(spec.offpath_spread, dtype=float)[rng.integers(0, len(spec.offpath_spread), size=k)]
+    delta = rng.uniform(-1.0, 1.0, size=(k, problem.nx)) * spread[:, None] * problem.sample_halfwidth
+    states = np.clip(data["X"][source, spec.horizon] + delta, problem.x_lb, problem.x_ub)
+    return source, spread, states
+
+
+def _offpath(spec: DataSpec, problem: Problem, splits: dict[str, dict[str, np.ndarray]], root: np.random.SeedSequence,
+             engine: str, workers: int, scheduler: str | None, progress: bool) -> dict[str, dict[str, np.ndarray]]:
+    """Each split's off-path samples, labelled by the tail problem (Phi_gamma with M = 0: every stage tightened)."""
+    tail_spec = dataclasses.replace(spec, horizon=0)
+    tail_build = str(build_c_engine(tail_spec, problem)) if engine == "c" else None
+    seqs = dict(zip(("train", "val"), root.spawn(2)))  # after the chains' two: their streams are unchanged
+    draws = {split: _offpath_draws(spec, problem, data, seqs[split]) for split, data in splits.items()}
+    jobs = []
+    for split, (source, _, states) in draws.items():
+        for start in range(0, len(states), SAMPLES_PER_CHAIN):
+            sel = slice(start, start + SAMPLES_PER_CHAIN)
+            params = splits[split]["P"][source[sel]] if problem.n_p else None
+            jobs.append((split, start, (states[sel], params)))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(d[2]) for d in draws.values()), desc="off-path", unit="sample", smoothing=0.05)
+    try:
+        results = map_with_progress(_run_offpath, [job for _, _, job in jobs], workers=workers, scheduler=scheduler,
+                                    initializer=_worker_init, initargs=(tail_spec, problem, tail_build),
+                                    on_message=bar.update if bar else None)
+    finally:
+        if bar:
+            bar.close()
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for split, (source, spread, _) in draws.items():
+        rows = [(start, r) for (s, start, _), r in zip(jobs, results) if s == split]
+        kept = np.concatenate([start + r["kept"] for start, r in rows]) if rows else np.zeros(0, dtype=np.int64)
+        X = [x for _, r in rows for x in r["X"]]
+        U = [u for _, r in rows for u in r["U"]]
+        data = {"X": np.array(X).reshape(len(X), spec.tail + 1, problem.nx),
+                "U": np.array(U).reshape(len(U), spec.tail, problem.nu),
+                "iterations": np.concatenate([r["iterations"] for _, r in rows]) if rows else np.zeros(0, dtype=np.int64),
+                "source": source[kept], "spread": spread[kept], "drawn": np.int64(len(source))}
+        if problem.n_p:
+            data["P"] = splits[split]["P"][source[kept]]
+        out[split] = data
+    return out
+
+
 def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress: bool = True,
              command: str | None = None, engine: str = "python", scheduler: str | None = None) -> dict[str, Any]:
     """Run all chains, verify the tightening, and write the data set atomically.
@@ -250,7 +344,6 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
     finally:
         if bar:
             bar.close()
-    elapsed = time.perf_counter() - t0
 
     splits: dict[str, dict[str, np.ndarray]] = {}
     for split in ("train", "val"):
@@ -260,13 +353,18 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         keys = ("X", "U", "iterations", "fresh") + (("P",) if problem.n_p else ())
         splits[split] = {k: np.concatenate([r[k] for r in chunk]) for k in keys}
         splits[split]["chain"] = np.concatenate([np.full(len(r["X"]), r["chain"]) for r in chunk])
+    offpath = _offpath(spec, problem, splits, root, engine, workers, scheduler, progress) if spec.offpath_ratio else {}
+    for split, data in offpath.items():
+        splits[split].update({f"offpath_{k}": v for k, v in data.items()})
+    elapsed = time.perf_counter() - t0
 
     # the point of Phi_gamma: every stored tail state lies in the tightened box
     worst = 0.0
     for data in splits.values():
-        tail = data["X"][:, spec.horizon + 1:, :]
-        excess = np.maximum(tail - (problem.x_ub - spec.gamma), (problem.x_lb + spec.gamma) - tail)
-        worst = max(worst, float(excess.max()))
+        for tail in (data["X"][:, spec.horizon + 1:, :], data.get("offpath_X", data["X"][:0])[:, 1:, :]):
+            if tail.size:
+                excess = np.maximum(tail - (problem.x_ub - spec.gamma), (problem.x_lb + spec.gamma) - tail)
+                worst = max(worst, float(excess.max()))
     if worst > TIGHTENING_TOLERANCE:
         raise NhError(f"datagen: a stored tail state leaves the tightened box by {worst:.3g} (> {TIGHTENING_TOLERANCE}); "
                       "the solver returned an inaccurate optimum, lower the IPOPT tolerance")
@@ -282,6 +380,8 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         "iterations_mean": float(np.mean(np.concatenate([d["iterations"] for d in splits.values()]))),
         "fresh_fraction": float(np.mean(np.concatenate([d["fresh"] for d in splits.values()]))),
         "chains": len(jobs),
+        **({"offpath_samples": int(sum(len(d["source"]) for d in offpath.values())),
+            "offpath_failures": int(sum(int(d["drawn"]) - len(d["source"]) for d in offpath.values()))} if offpath else {}),
         "max_tail_excess_over_tightened_box": worst,
         "engine": engine,
     }
@@ -325,6 +425,19 @@ class Dataset:
     def parameters(self, name: str) -> np.ndarray | None:
         """The run-time parameters of each sample of a split (None for a problem without them)."""
         return self.arrays.get(f"{name}_P")
+
+    def tails(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Per sample of a split, the chains' then the off-path ones: x_M, the tail states
+        x_{M+1..N}, the tail's inputs u_M..u_{N-1}, and the parameters (None without them)."""
+        X, U = self.split(name)
+        M, P = self.horizon, self.parameters(name)
+        x_M, tail, inputs = X[:, M], X[:, M + 1:], U[:, M:]
+        if f"{name}_offpath_X" in self.arrays:
+            OX, OU = self.arrays[f"{name}_offpath_X"], self.arrays[f"{name}_offpath_U"]
+            x_M, tail, inputs = np.concatenate([x_M, OX[:, 0]]), np.concatenate([tail, OX[:, 1:]]), np.concatenate([inputs, OU])
+            if P is not None:
+                P = np.concatenate([P, self.arrays[f"{name}_offpath_P"]])
+        return x_M, tail, inputs, P
 
 
 def load_dataset(path: str | Path) -> Dataset:

@@ -95,7 +95,9 @@ class OCPSpec:
         variant = variants.BY_NAME.get(self.controller)
         if variant is None or not variant.optimising:
             raise NhError(f"controller {self.controller!r}: not an optimisation-based controller; choose one of {', '.join(OPTIMISING)}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
+        # phi_gamma with M = 0 is the tail's own problem (every stage tightened): it labels off-path states
+        least = 0 if self.controller == "phi_gamma" else 1
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < least:
             raise NhError(f"horizon {self.horizon}: must be a positive integer", args_named=("horizon",))
         if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
             raise NhError(f"tail {self.tail}: must be a non-negative integer", args_named=("tail",))

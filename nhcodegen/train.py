@@ -60,23 +60,23 @@ class TrainSpec:
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
     X, U = data.split(split)
-    M = data.horizon
-    P = data.parameters(split)
+    x_M, tail, tail_inputs, P = data.tails(split)  # the off-path samples too
     if problem.n_p and P is None:
         raise NhError(f"data set: has no parameters, problem {problem.name!r} has {', '.join(problem.parameters)}; regenerate it")
-    x_M = X[:, M] if not problem.n_p else np.hstack([X[:, M], P])
+    if problem.n_p:
+        x_M = np.hstack([x_M, P])
     if kind == "state":
-        return x_M, X[:, M + 1:].reshape(len(X), -1)
+        return x_M, tail.reshape(len(tail), -1)
     if kind == "cost":
         if problem.n_p:  # the reference at each sample's parameters
             refs = [problem.reference_at(p) for p in P]
             x_ref, u_ref = np.array([r[0] for r in refs])[:, None, :], np.array([r[1] for r in refs])[:, None, :]
         else:
             x_ref, u_ref = problem.x_ref, problem.u_ref
-        tail = X[:, M + 1:] - x_ref
+        tail = tail - x_ref
         state_cost = np.einsum("ski,ij,skj->s", tail[:, :-1], problem.Q, tail[:, :-1])
         state_cost += np.einsum("si,ij,sj->s", tail[:, -1], problem.P, tail[:, -1])
-        du = U[:, M:] - u_ref
+        du = tail_inputs - u_ref
         input_cost = np.einsum("ski,ij,skj->s", du, problem.R, du)
         return x_M, np.stack([state_cost, input_cost], axis=1)
     if problem.n_p:

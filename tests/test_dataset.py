@@ -83,3 +83,70 @@ def test_c_engine_gives_the_python_engines_optima(tmp_path, monkeypatch):
         assert np.mean(np.abs(xb - xa)) < 1e-6
     with pytest.raises(NhError, match="--engine"):
         generate(spec, tmp_path / "x.npz", workers=1, progress=False, engine="matlab")
+
+
+OFFPATH_SEED = 11
+
+
+@pytest.mark.parametrize("model", ["pendulum", "quad_params"])
+def test_offpath_states_are_labelled_by_the_tail_problem(tmp_path, model):
+    """Off-path samples: x_M of a split's own samples moved within the drawn spread, labelled by the
+    tail problem (Phi_gamma with M = 0). By the principle of optimality that problem, solved from a
+    chain sample's x_M, gives back the chain's own tail, so it is the right label off the path too."""
+    import dataclasses
+
+    from nhcodegen.dataset import PythonEngine
+    from nhcodegen.problem import load_problem
+    from nhcodegen.train import features_labels
+
+    if model == "pendulum":
+        problem, (M, T, gamma) = load_problem("pendulum"), (8, 22, 0.25)
+    else:  # several inputs, a non-zero equilibrium and run-time parameters
+        from test_parameters import quad_with_parameters
+
+        problem, (M, T, gamma) = quad_with_parameters(), (4, 6, 0.05)
+    print(f"seed {OFFPATH_SEED}")
+    spec = DataSpec(problem, M, T, gamma, 40, 10, OFFPATH_SEED, offpath_ratio=1.0, offpath_spread=(0.02, 0.1))
+    result = generate(spec, tmp_path / "o.npz", workers=2, progress=False)
+    data = load_dataset(tmp_path / "o.npz")
+    assert data.meta["offpath_ratio"] == 1.0 and data.meta["offpath_spread"] == [0.02, 0.1]
+    for split, n in (("train", 40), ("val", 10)):
+        X, _ = data.split(split)
+        OX, OU = data.arrays[f"{split}_offpath_X"], data.arrays[f"{split}_offpath_U"]
+        source, spread = data.arrays[f"{split}_offpath_source"], data.arrays[f"{split}_offpath_spread"]
+        assert 0.5 * n <= len(OX) <= n and OX.shape[1:] == (T + 1, problem.nx) and OU.shape[1:] == (T, problem.nu)
+        assert set(np.unique(spread)) <= {0.02, 0.1}
+        moved = np.abs(OX[:, 0] - X[source, M])
+        assert (moved <= spread[:, None] * problem.sample_halfwidth + 1e-12).all() and moved.max() > 0
+        assert (OX[:, 1:] <= problem.x_ub - gamma + 1e-6).all() and (OX[:, 1:] >= problem.x_lb + gamma - 1e-6).all()
+        assert (OU >= problem.u_lb - 1e-6).all() and (OU <= problem.u_ub + 1e-6).all()
+        if problem.n_p:
+            np.testing.assert_array_equal(data.arrays[f"{split}_offpath_P"], data.parameters(split)[source])
+    assert result["offpath_samples"] == len(data.arrays["train_offpath_X"]) + len(data.arrays["val_offpath_X"])
+    # the training pairs: the chains' then the off-path ones
+    x, y = features_labels(problem, data, "state", "train")
+    n_off = len(data.arrays["train_offpath_X"])
+    assert x.shape[0] == 40 + n_off and y.shape == (40 + n_off, T * problem.nx)
+    np.testing.assert_array_equal(y[40:], data.arrays["train_offpath_X"][:, 1:].reshape(n_off, -1))
+    # the tail problem from a chain sample's x_M gives back that sample's tail
+    engine = PythonEngine(dataclasses.replace(spec, horizon=0), problem)
+    X, _ = data.split("train")
+    P = data.parameters("train")
+    for i in range(0, 40, 8):
+        states, _, info = engine.solve(X[i, M], True, None if P is None else P[i])
+        assert info.success
+        np.testing.assert_allclose(states, X[i, M:], atol=2e-4)
+
+
+def test_offpath_off_keeps_the_file_and_bad_settings_are_refused(tmp_path):
+    print(f"seed {OFFPATH_SEED}")
+    a = generate(DataSpec("pendulum", 8, 22, 0.25, 20, 0, OFFPATH_SEED), tmp_path / "a.npz", workers=1, progress=False)
+    b = generate(DataSpec("pendulum", 8, 22, 0.25, 20, 0, OFFPATH_SEED, offpath_ratio=0.0, offpath_spread=(0.5,)),
+                 tmp_path / "b.npz", workers=1, progress=False)
+    assert a["content_hash"] == b["content_hash"] and "offpath_ratio" not in load_dataset(tmp_path / "a.npz").meta
+    for bad, fragment in (({"offpath_ratio": -1.0}, "^offpath_ratio -1.0: must be in"),
+                          ({"offpath_ratio": 1.0, "offpath_spread": (0.0,)}, r"^offpath_spread \[0.0\]: give"),
+                          ({"offpath_ratio": 1.0, "offpath_spread": ()}, r"^offpath_spread \[\]: give")):
+        with pytest.raises(NhError, match=fragment):
+            generate(DataSpec("pendulum", 8, 22, 0.25, 10, 0, 0, **bad), tmp_path / "x.npz", workers=1, progress=False)
+        assert not (tmp_path / "x.npz").exists()
