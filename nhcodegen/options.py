@@ -163,6 +163,15 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "step's QP; a step that breaks a row left out is solved again with every row (so the step is the QP's "
                   "with every row either way); 0.5 or more: every row in every QP", default=0.25, solvers=_SQP_FAMILY,
                   only_with_tail_rows=True),
+    # measured (docs/performance.md, section 3): one step per solve lags where the solution moves far
+    # (the torque pendulum's swing, the quadrotor's fast climb: +4.3 % and +1.75 % J); a further step
+    # only where the QP's model of the l1 merit missed the merit at the new iterate, at most 5 steps
+    RuntimeOption("rti_max_iter", 1, 1000, APPLY_SQP_INT, "RTI: Gauss-Newton steps per warm solve at most (1: "
+                  "classic RTI); a further step is taken while the last one's model error is above rti_model_tol",
+                  integer=True, default=5, solvers=(SOLVER_RTI,)),
+    RuntimeOption("rti_model_tol", 0.0, POSITIVE_MAX, APPLY_SQP_NUM, "RTI: another step when |phi(w + d) - q(d)| / "
+                  "max(1, |f(w + d)|) exceeds this, phi = f + nu |viol|_1 the merit at the new iterate (nu the QP's "
+                  "largest multiplier), q the QP's objective plus f(w)", default=1e-4, solvers=(SOLVER_RTI,)),
     # measured (docs/performance.md): RTI keeps Gauss-Newton (one convex QP per solve, bounded); SQP to
     # convergence takes the exact Hessian (3-4 iterations against 13-50 with Gauss-Newton on the swing-up)
     RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "

@@ -34,6 +34,10 @@ HESSIANS = ("exact", "gauss-newton")
 # SQP to convergence: stop when the step's infinity norm is below this (scaled by max(1, |w|))
 SQP_STEP_TOL = 1e-9
 SQP_MAX_ITER = 50
+# RTI: full steps per warm solve at most, and the model error above which another is taken (the
+# runtime options rti_max_iter and rti_model_tol, nhcodegen/options.py; :func:`model_error`)
+RTI_MAX_ITER = 5
+RTI_MODEL_TOL = 1e-4
 LINE_SEARCH_MAX = 30
 ARMIJO = 1e-4
 MERIT_EPS = 1e-12
@@ -111,6 +115,19 @@ def qp_objective(qp: QP, d: np.ndarray) -> float:
     return float(qp.g @ d + 0.5 * d @ qp.H @ d)
 
 
+def model_error(fns: "StepFunctions", ocp: OCP, qp: QP, lam_a: np.ndarray, w: np.ndarray, d: np.ndarray,
+                p: np.ndarray) -> float:
+    """How far the QP's model of the l1 merit missed it after the full step d from w (the generated
+    controller's NAME_model_error): |phi(w + d) - f(w) - q(d)| / max(1, |f(w + d)|), phi = f + nu
+    |viol|_1 with nu the QP's largest constraint multiplier, q the QP's objective."""
+    nu = float(np.max(np.abs(lam_a), initial=0.0))
+    wd = w + d
+    f = fns.objective(wd, p)
+    g = fns.constraints(wd, p)
+    viol = float(np.sum(np.maximum(0, ocp.lbg - g) + np.maximum(0, g - ocp.ubg)))
+    return abs(f + nu * viol - fns.objective(w, p) - qp_objective(qp, d)) / max(1.0, abs(f))
+
+
 def qp_violation(qp: QP, d: np.ndarray) -> float:
     Ad = qp.A @ d
     return float(max(np.max(Ad - qp.uba), np.max(qp.lba - Ad), np.max(d - qp.ubx), np.max(qp.lbx - d), 0.0))
@@ -170,7 +187,8 @@ class PythonSQP:
             w = ocp.shift(self.w)
             lam_g, lam_x = ocp.shift_duals(self.lam_g, self.lam_x)
         w[ocp.x_index[0]] = x
-        iters = 1 if (self.mode == "rti" and not cold) else self.max_iter
+        rti_warm = self.mode == "rti" and not cold
+        iters = RTI_MAX_ITER if rti_warm else self.max_iter
         self.steps = []
         ok = False
         for it in range(iters):
@@ -180,11 +198,13 @@ class PythonSQP:
                 ok = False
                 break
             d = sol["x"]
-            t = 1.0 if self.mode == "rti" and not cold else self.line_search(w, x, d, qp, sol)
-            w = w + t * d
+            t = 1.0 if rti_warm else self.line_search(w, x, d, qp, sol)
+            w_old, w = w, w + t * d
             lam_g, lam_x = lam_g + t * (sol["lam_a"] - lam_g), lam_x + t * (sol["lam_x"] - lam_x)
             ok = True
-            if iters > 1 and np.max(np.abs(d) / np.maximum(1.0, np.abs(w))) <= SQP_STEP_TOL:
+            if np.max(np.abs(d) / np.maximum(1.0, np.abs(w_old))) <= SQP_STEP_TOL:
+                break
+            if rti_warm and it + 1 < iters and model_error(self.fns, ocp, qp, sol["lam_a"], w_old, d, x) <= RTI_MODEL_TOL:
                 break
         elapsed = time.perf_counter() - t0
         if not ok:
@@ -362,7 +382,10 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
         problem, ipopt = python_twin(build_dir, c.manifest, problem)
         ocp, fns = ipopt.ocp, None
         steps = problem.steps if steps is None else steps
-        exact = c.manifest["ocp"]["runtime_defaults"].get("exact_hessian", 0)
+        defaults = c.manifest["ocp"]["runtime_defaults"]
+        exact = defaults.get("exact_hessian", 0)
+        rti_iters, rti_tol = int(defaults.get("rti_max_iter", 1)), float(defaults.get("rti_model_tol", 0.0))
+        model_errors, stop_disagreements = [], []
         fns = StepFunctions(ocp)
         plant = problem.step_function()
         x = problem.x_init.copy()
@@ -378,12 +401,27 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
             xs, us = c.predicted()
             w_c = _w_of(ocp, xs[:ocp.M + 1], us)
             xp = project_x0(problem, x)
-            if info.iterations == 1 and w_prev is not None and not exact:
+            if (solver == "rti" or info.iterations == 1) and w_prev is not None and not exact:
+                # the C solve's steps again (an RTI solve takes 1 to rti_max_iter), each QP by qpsol at
+                # the Python iterate: the last one's solution against the C plan; and whether the
+                # model error agrees with the C controller's choice to stop there
                 w_lin = ocp.shift(w_prev)
                 w_lin[ocp.x_index[0]] = xp
-                qp = fns.qp(w_lin, xp, np.zeros(ocp.n_g), "gauss-newton")
-                qp.lbx[:ocp.nx], qp.ubx[:ocp.nx] = -np.inf, np.inf  # x_0 is fixed by its row (as in C)
-                sol = solve_qp(qp, qp_solver)
+                for j in range(info.iterations):
+                    if j:
+                        err = model_error(fns, ocp, qp, sol["lam_a"], w_lin, sol["x"], xp)
+                        model_errors.append(err)
+                        if err <= rti_tol:  # the C controller took another step where Python would stop
+                            stop_disagreements.append((t, j, err))
+                        w_lin = w_lin + sol["x"]
+                    qp = fns.qp(w_lin, xp, np.zeros(ocp.n_g), "gauss-newton")
+                    qp.lbx[:ocp.nx], qp.ubx[:ocp.nx] = -np.inf, np.inf  # x_0 is fixed by its row (as in C)
+                    sol = solve_qp(qp, qp_solver)
+                if solver == "rti" and info.iterations < rti_iters:
+                    err = model_error(fns, ocp, qp, sol["lam_a"], w_lin, sol["x"], xp)
+                    model_errors.append(err)
+                    if err > rti_tol and np.max(np.abs(sol["x"]) / np.maximum(1.0, np.abs(w_lin))) > SQP_STEP_TOL:
+                        stop_disagreements.append((t, info.iterations, err))  # C stopped, Python would not
                 w_py = w_lin + sol["x"]
                 qp_diff.append(float(np.max(np.abs(w_c - w_py) / np.maximum(1.0, np.abs(w_py)))))
                 d_c = w_c - w_lin
@@ -423,7 +461,9 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
         "max_qp_objective_diff": max(qp_obj, default=0.0), "max_qp_violation": max(qp_viol, default=0.0),
         "converged_solves_compared": len(conv_diff),
         "max_converged_diff": max(conv_diff, default=0.0), "max_converged_objective_diff": max(conv_obj, default=0.0),
-        "max_converged_violation": max(conv_viol, default=0.0), "cost_c": loop_c_cost, "cost_ipopt": loop_ipopt.cost,
+        "max_converged_violation": max(conv_viol, default=0.0),
+        "rti_steps_per_solve": float(np.mean(iters[1:])) if solver == "rti" and len(iters) > 1 else None,
+        "rti_stop_disagreements": stop_disagreements, "cost_c": loop_c_cost, "cost_ipopt": loop_ipopt.cost,
         "cost_rel_diff": cost_rel, "max_state_box_excess": float(excess.max()), "max_iterations": int(max(iters, default=0)),
         "qp_solver": qp_solver, "tolerances": VERIFY_TOLERANCES, "seconds": time.perf_counter() - t0,
     }
@@ -431,6 +471,10 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
                           "max_converged_violation", "max_state_box_excess") if not result[k] <= VERIFY_TOLERANCES[k]]
     if not cost_rel <= tol_cost:
         failed.append("cost_rel_diff")
+    # a stop (or a further step) of the C controller where Python's model error is on the other side
+    # of rti_model_tol by more than 1 % of it (within that the two evaluations' rounding may decide)
+    if any(abs(err - rti_tol) > 0.01 * rti_tol for _, _, err in stop_disagreements):
+        failed.append("rti_stop_disagreements")
     if not result["all_ok"] or len(statuses) < steps or not loop_ipopt.feasible:
         failed.append("feasibility")
     if solver == "rti" and not exact and not qp_diff:
@@ -459,6 +503,9 @@ def format_verify(r: dict[str, Any]) -> str:
          f"{tol['max_converged_objective_diff']:.0e}"),
         ("  C solution's constraint violation", f"{r['max_converged_violation']:.3e}", f"{tol['max_converged_violation']:.0e}"),
         ("  solutions' distance (reported)", f"{r['max_converged_diff']:.3e}", ""),
+        *([("RTI steps per warm solve (mean)", f"{r['rti_steps_per_solve']:.3f}", ""),
+           ("  stops unlike Python's model error", str(len(r["rti_stop_disagreements"])), "0")]
+          if r.get("rti_steps_per_solve") is not None else []),
         ("closed loop J (C / IPOPT)", f"{r['cost_c']:.6f} / {r['cost_ipopt']:.6f}", ""),
         ("closed loop J rel. diff", f"{r['cost_rel_diff']:.3e}", f"{cost_tol:.0e}"),
         ("state box excess / box size", f"{r['max_state_box_excess']:.3e}", f"{tol['max_state_box_excess']:.0e}"),

@@ -29,8 +29,24 @@ def test_rti_closed_loop_stays_in_the_box(nh_rti, pendulum):
     assert loop.feasible and set(loop.statuses) == {"ok"}
     size = pendulum.x_ub - pendulum.x_lb
     assert np.all(loop.states >= pendulum.x_lb - 1e-3 * size) and np.all(loop.states <= pendulum.x_ub + 1e-3 * size)
-    # RTI: one SQP step per solve after the cold first one
-    assert loop.iterations[0] > 1 and set(loop.iterations[1:].tolist()) == {1}
+    # RTI: after the cold first solve one full step per solve, a further one (at most rti_max_iter = 5)
+    # only where the model error asks for it: most solves take one
+    warm = loop.iterations[1:]
+    assert loop.iterations[0] > 5 and warm.min() == 1 and warm.max() <= 5 and np.mean(warm == 1) > 0.5
+
+
+def test_rti_with_one_step_per_solve_is_classic_rti(nh_rti, pendulum):
+    """rti_max_iter 1: exactly one step per warm solve; the further steps of the default bring J
+    closer to the IPOPT controller's (the swing-up's J is lower with one step, by the tail's
+    optimism: -0.025 % against -0.006 %, docs/performance.md section 3)."""
+    loops = {}
+    for k in (1, 5):
+        with CController(nh_rti) as c:
+            assert c.set_option("rti_max_iter", k) == 0
+            loops[k] = run_closed_loop(pendulum, c)
+    assert set(loops[1].iterations[1:].tolist()) == {1} and loops[5].iterations[1:].max() > 1
+    assert loops[1].feasible and loops[5].feasible
+    assert abs(loops[1].cost - loops[5].cost) > 1e-4 * loops[5].cost  # the further steps change the loop
 
 
 def test_rti_build_is_pure_c_without_allocation_after_init(nh_rti):
@@ -127,6 +143,29 @@ def test_rti_on_several_inputs_and_nonzero_hover(quad_rti):
                           check=True).stdout.split()
     names = [s for s in syms if re.fullmatch(r"[A-Za-z_]\w*", s) and s not in ("T", "D", "R", "B")]
     assert names and all(n.startswith("quad_") for n in names), [n for n in names if not n.startswith("quad_")]
+
+
+@pytest.mark.parametrize("model, steps, rti_tol, one_step_over", [
+    ("torque_pendulum", None, 5e-4, 0.02),   # measured: 1.1e-4 (one step per solve: +4.3 %)
+    ("planar_quadrotor", None, 2e-3, 0.01),  # measured: 9.3e-4 (one step per solve: +1.75 %)
+])
+def test_rti_nh_on_other_models_follows_the_ipopt_controller(tmp_path, model, steps, rti_tol, one_step_over):
+    """The nh RTI controller with each model's shipped network: every QP against qpsol, the closed
+    loop's J against the IPOPT nh controller's (verify_sqp), and the further steps are what brings it
+    there: with one step per solve J is more than one_step_over above it."""
+    from nhcodegen.sqp import verify_sqp
+
+    out = tmp_path / f"{model}_rti"
+    run_cli("build", "--solver", "rti", "--problem", f"examples/models/{model}.py", "-o", out, check=True,
+            cwd=str(Path(__file__).resolve().parents[1]))
+    r = verify_sqp(out, steps=steps)
+    assert r["passed"], r["failed_checks"]
+    assert r["cost_rel_diff"] <= rti_tol and not r["rti_stop_disagreements"]
+    assert 1.0 < r["rti_steps_per_solve"] < 2.5
+    with CController(out) as c:
+        assert c.set_option("rti_max_iter", 1) == 0
+        one = run_closed_loop(c.problem(), c, steps=steps)
+    assert one.feasible and one.cost > (1 + one_step_over) * r["cost_ipopt"]
 
 
 def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
