@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="nhmpc", help="the controller's name, a lowercase C identifier: prefix of its functions "
                    "(NAME_solve), macros (NAME_NX), files (NAME.h, libNAME.a, NAME.pc) and CMake target")
     p.add_argument("--solver", default="ipopt", choices=("ipopt", "rti", "sqp"),
-                   help="ipopt (the reference); rti: pure C99, one SQP step per solve after a converged first one; "
+                   help="ipopt (the reference); rti: pure C99, one Gauss-Newton step per solve after a converged first one "
+                   "(a further one, at most rti_max_iter, where the step's model error is large); "
                    "sqp: pure C99, SQP to convergence (QP: the runtime's Riccati interior point)")
     from .targets import TARGETS
 

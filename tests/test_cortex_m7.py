@@ -176,9 +176,13 @@ def test_rti_instruction_counts_identical_across_runs(rti):
     assert first["summary"]["final_state"] == second["summary"]["final_state"]
     stats = cortexm.count_stats(first["counts"])
     assert all(c % cortexm.INSTRUCTIONS_PER_TICK == 0 and c > 0 for c in first["counts"])
-    # the cold first solve iterates to convergence; every later one is one SQP step
+    # the cold first solve iterates to convergence; a later one takes one Gauss-Newton step, a further
+    # one (at most rti_max_iter) only where the model error asks for it: most take one
+    from nhcodegen.options import BY_NAME
+
     assert stats["first"] > 3 * stats["median_after_first"], stats
-    assert all(it == 1 for _, it in first["solves"][1:]), first["solves"][:5]
+    warm = [it for _, it in first["solves"][1:]]
+    assert 1 <= min(warm) and max(warm) <= BY_NAME["rti_max_iter"].default and warm.count(1) > len(warm) / 2, warm[:10]
     print(f"{rti['model']}: instructions per solve {stats}")
 
 
