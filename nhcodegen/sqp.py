@@ -8,7 +8,9 @@ lbw <= w <= ubw`` (:class:`nhcodegen.ocp.OCP`) is the QP in the step d::
 with A = dg/dw and H the Hessian of the Lagrangian (``exact``) or of the objective alone with
 the network's own curvature dropped (``gauss-newton``: 2Q, 2R and J' d2cost J, always positive
 semidefinite). The new iterate is w + d with the QP's multipliers (a full step: RTI takes one
-such step per sampling instant; SQP repeats it until the step vanishes).
+such step per sampling instant, and a further one, at most RTI_MAX_ITER in all, only where
+:func:`model_error` says the step's linearisation did not hold; SQP repeats it until the step
+vanishes).
 
 The generated C controller (``templates/nhmpc_sqp.c.j2``) evaluates the same functions
 (``codegen.generated_functions``: with a network the split functions, whose y, J and
