@@ -165,13 +165,17 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   only_with_tail_rows=True),
     # measured (docs/performance.md, section 3): one step per solve lags where the solution moves far
     # (the torque pendulum's swing, the quadrotor's fast climb: +4.3 % and +1.75 % J); a further step
-    # only where the QP's model of the l1 merit missed the merit at the new iterate, at most 5 steps
-    RuntimeOption("rti_max_iter", 1, 1000, APPLY_SQP_INT, "RTI: Gauss-Newton steps per warm solve at most (1: "
-                  "classic RTI); a further step is taken while the last one's model error is above rti_model_tol",
-                  integer=True, default=5, solvers=(SOLVER_RTI,)),
-    RuntimeOption("rti_model_tol", 0.0, POSITIVE_MAX, APPLY_SQP_NUM, "RTI: another step when |phi(w + d) - q(d)| / "
-                  "max(1, |f(w + d)|) exceeds this, phi = f + nu |viol|_1 the merit at the new iterate (nu the QP's "
-                  "largest multiplier), q the QP's objective plus f(w)", default=1e-4, solvers=(SOLVER_RTI,)),
+    # only where the QP's model of the l1 merit missed the merit at the new iterate, at most 5 steps.
+    # SQP: the same phase first in every warm solve, then to convergence; with 8 and 1e-5 the torque
+    # pendulum's SQP takes the IPOPT controller's local solutions (without it: +1.97 % J)
+    RuntimeOption("rti_max_iter", 0, 1000, APPLY_SQP_INT, "full Gauss-Newton steps of a warm solve's real-time "
+                  "iteration phase at most: a further one while the last one's model error is above rti_model_tol. "
+                  "RTI: the whole warm solve (1: classic RTI; 0 counts as 1); SQP: then to convergence (0: no phase)",
+                  integer=True, default=5, solvers=_SQP_FAMILY, solver_defaults=((SOLVER_SQP, 8.0),)),
+    RuntimeOption("rti_model_tol", 0.0, POSITIVE_MAX, APPLY_SQP_NUM, "the phase ends when |phi(w + d) - q(d)| / "
+                  "max(1, |f(w + d)|) is at most this, phi = f + nu |viol|_1 the merit at the new iterate (nu the QP's "
+                  "largest multiplier), q the QP's objective plus f(w)", default=1e-4, solvers=_SQP_FAMILY,
+                  solver_defaults=((SOLVER_SQP, 1e-5),)),
     # measured (docs/performance.md): RTI keeps Gauss-Newton (one convex QP per solve, bounded); SQP to
     # convergence takes the exact Hessian (3-4 iterations against 13-50 with Gauss-Newton on the swing-up)
     RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "

@@ -181,6 +181,25 @@ def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
     assert r["max_iterations"] <= 30  # the cold first solve (16-24 measured); warm ones take 3-7
 
 
+def test_sqp_on_the_torque_pendulum_takes_the_ipopt_controllers_local_solutions(tmp_path):
+    """Torque pendulum nh (15, 45): several local solutions along the swing (docs/performance.md,
+    section 3). Each warm solve's real-time-iteration phase (Gauss-Newton full steps while the model
+    error is above 1e-5, at most 8) before converging is what keeps the SQP on the IPOPT controller's
+    branches: J equal to its to 1e-6; without the phase (rti_max_iter 0) it is 538.27, +1.97 %."""
+    from nhcodegen.sqp import verify_sqp
+
+    out = tmp_path / "torque_sqp"
+    run_cli("build", "--solver", "sqp", "--problem", "examples/models/torque_pendulum.py", "-o", out, check=True,
+            cwd=str(Path(__file__).resolve().parents[1]))
+    r = verify_sqp(out)
+    assert r["passed"], r["failed_checks"]
+    assert r["cost_rel_diff"] <= 1e-6 and r["converged_solves_compared"] == 120
+    with CController(out) as c:
+        assert c.set_option("rti_max_iter", 0) == 0
+        without = run_closed_loop(c.problem(), c)
+    assert without.feasible and without.cost > 1.01 * r["cost_ipopt"]
+
+
 def test_generated_sources_are_deterministic(tmp_path):
     from nhcodegen import build as build_mod
     from nhcodegen.codegen import BuildSettings, input_hash
