@@ -46,6 +46,9 @@ class TrainSpec:
     lr: float = 3e-3
     lr_final: float = 1e-5
     weight_decay: float = 0.0
+    # shift a state network's output so that the regulated point maps exactly onto its own
+    # tail (anchor_at_reference): the closed loop's rest is then a fixed point of the shift
+    anchor: bool = False
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
@@ -56,6 +59,8 @@ class TrainSpec:
             raise NhError(f"hidden {self.hidden}: need at least one layer of at least one unit", args_named=("hidden",))
         if self.batch_size < 1 or not (self.lr > 0):
             raise NhError("batch_size and lr must be positive", args_named=("batch_size", "lr"))
+        if self.anchor and self.kind != "state":
+            raise NhError(f"anchor: only for state networks (kind {self.kind}); train without --anchor", args_named=("anchor",))
 
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +88,29 @@ def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> t
         raise NhError(f"kind imitation: not available for a problem with parameters ({', '.join(problem.parameters)}); "
                       "train a state or cost network", args_named=("kind",))
     return X[:, 0], U[:, 0]
+
+
+def check_anchor(problem: Problem) -> None:
+    if problem.n_p:
+        raise NhError(f"anchor: problem {problem.name!r} has run-time parameters ({', '.join(problem.parameters)}), "
+                      "its regulated point moves with them; train without --anchor", args_named=("anchor",))
+
+
+def anchor_at_reference(net: MLP, problem: Problem) -> float:
+    """Shift a state network's output (its out_mean) so that x_M = x_ref maps exactly onto the tail
+    x_ref, ..., x_ref; returns the largest shift. Without it the network's error there (a few 1e-3
+    on the torque pendulum) makes the NLP's solution at rest a plan that drifts away from x_ref: each
+    shifted warm start is off by a stage and every solve at rest takes a Newton step more than the
+    baseline's (docs/performance.md, section 6). A problem with run-time parameters moves x_ref with
+    them, which one constant shift cannot follow: refused."""
+    check_anchor(problem)
+    x_ref = np.asarray(problem.x_ref, dtype=float)
+    if net.n_in != x_ref.size or net.n_out % x_ref.size:
+        raise NhError(f"anchor: the network maps {net.n_in} inputs to {net.n_out} outputs, not x_M to a state tail",
+                      args_named=("anchor",))
+    error = net(x_ref) - np.tile(x_ref, net.n_out // x_ref.size)
+    net.out_mean = net.out_mean - error
+    return float(np.abs(error).max())
 
 
 def r2_score(y: np.ndarray, y_hat: np.ndarray) -> float:
@@ -243,10 +271,13 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
     x, y = features_labels(problem, data, spec.kind, "train")
     t0 = time.perf_counter()
     net = fit(x, y, spec, seed, progress)
+    anchor_shift = anchor_at_reference(net, problem) if spec.anchor else None
     if problem.n_p:  # what the controllers check a network's inputs against (as its saved metadata says)
         net.metadata["parameters"] = list(problem.parameters)
     seconds = time.perf_counter() - t0
     metrics = evaluate(net, problem, data, spec.kind, float(data.meta["gamma"]))
+    if anchor_shift is not None:
+        metrics["anchor_shift"] = anchor_shift
     cl = closed_loop_rank(net, problem, spec.kind, data.horizon, data.tail)
     return {"seed": seed, "weights": net.weights, "biases": net.biases,
             "scaling": (net.in_mean, net.in_std, net.out_mean, net.out_std),
@@ -284,6 +315,8 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     if problem is not None:
         check_same_problem(made_for, as_problem(problem), f"data file {data_path}")
     problem = made_for
+    if spec.anchor:  # refused before any seed is trained
+        check_anchor(problem)
     out_dir = Path(out_dir)
     created = not out_dir.exists()
     ensure_writable_dir(out_dir, "-o")

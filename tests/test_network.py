@@ -112,3 +112,31 @@ def test_files_are_plain_arrays_no_pickle(tmp_path):
         for name in zf.namelist():
             header = zf.read(name)[:128]
             assert b"'descr': '|O'" not in header  # no object arrays anywhere
+
+
+def test_anchor_maps_the_reference_onto_its_own_tail(pendulum):
+    """train --anchor: the network's tail at x_ref is exactly x_ref, ..., x_ref; nothing else moves."""
+    from nhcodegen.train import anchor_at_reference
+
+    net = _random_mlp(seed=3)  # seed 3: far from anchored
+    x = np.random.default_rng(3).normal(size=(5, 4))
+    before_ref, before = net(pendulum.x_ref), net(x)
+    shift = anchor_at_reference(net, pendulum)
+    tail = np.tile(pendulum.x_ref, 22)
+    assert shift == pytest.approx(np.abs(before_ref - tail).max()) and shift > 0.1
+    np.testing.assert_allclose(net(pendulum.x_ref), tail, atol=1e-12)
+    np.testing.assert_allclose(net(x) - before, np.broadcast_to(tail - before_ref, before.shape), atol=1e-12)
+
+
+def test_anchor_refused_where_it_cannot_hold():
+    from nhcodegen.errors import NhError
+    from nhcodegen.problem import load_problem
+    from nhcodegen.train import anchor_at_reference
+
+    with pytest.raises(NhError, match="only for state networks"):
+        TrainSpec("cost", anchor=True).check()
+    from conftest import REPO
+
+    setpoint = load_problem(str(REPO / "examples" / "models" / "pendulum_setpoint.py"))
+    with pytest.raises(NhError, match="run-time parameters"):
+        anchor_at_reference(_random_mlp(n_in=4 + setpoint.n_p), setpoint)
