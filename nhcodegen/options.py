@@ -28,8 +28,10 @@ APPLY_WALL_TIME = "wall_time"        # the adapter: per-solve limit in wall-cloc
 APPLY_LAZY_TAIL_ROWS = "lazy_tail_rows"  # the adapter: solve without the tail-bound rows first
 APPLY_SQP_INT = "sqp_int"            # the SQP/RTI controller: an integer setting of its own (templates/nhmpc_sqp.c.j2)
 APPLY_SQP_NUM = "sqp_num"            # the SQP/RTI controller: a real setting of its own
+APPLY_WARM_EXTEND = "warm_extend"    # the controller's own: the last stage of the shifted warm start
+APPLY_NET_HESSIAN = "net_hessian"    # the controller's own: the network's curvature in the Hessian or not
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
-          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM)
+          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM, APPLY_WARM_EXTEND, APPLY_NET_HESSIAN)
 
 # the solvers a controller can be generated with (nhcodegen build --solver); IPOPT is the default
 SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP = "ipopt", "rti", "sqp"
@@ -169,6 +171,12 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "curvature), a step whose QP the Riccati recursion finds non-convex taking Gauss-Newton; "
                   "0: Gauss-Newton (the objective's Hessian, the network's curvature dropped; always convex)",
                   integer=True, default=0, solvers=_SQP_FAMILY, solver_defaults=((SOLVER_SQP, 1.0),)),
+    # measured (docs/performance.md, section 6): fewer iterations on the torque pendulum, more on the
+    # pendulum and the quadrotor, so not the default
+    RuntimeOption("warm_start_extend", 0, 1, APPLY_WARM_EXTEND, "the last stage of the shifted warm start: 0 repeats "
+                  "it; 1 the model's step from the stage before under its input", integer=True, default=0),
+    RuntimeOption("network_hessian", 0, 1, APPLY_NET_HESSIAN, "1: the exact Hessian of the network terms; 0: "
+                  "Gauss-Newton (the network's curvature left out; no effect without a network)", integer=True, default=1),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

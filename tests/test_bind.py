@@ -286,3 +286,29 @@ def test_lazy_tail_bounds_only_with_tail_rows(short_build):
         # not an option of a controller without tail rows (its table has no such row)
         assert c.set_option("lazy_tail_rows", 1) == 23 and c.set_option("lazy_tail_rows", 0) == 23
         assert "lazy_tail_rows" not in {o["name"] for o in c.manifest["ocp"]["runtime_options"]}
+
+
+def test_warm_start_extend_same_loop(short_build, pendulum):
+    """warm_start_extend 1 (the last stage of the warm start stepped by the model) starts elsewhere
+    and reaches the same solutions."""
+    from nhcodegen.simulate import run_closed_loop
+
+    with CController(short_build) as c:
+        repeated = run_closed_loop(pendulum, c, steps=40)
+        assert c.set_option("warm_start_extend", 1) == 0
+        stepped = run_closed_loop(pendulum, c, steps=40)
+    assert repeated.feasible and stepped.feasible
+    assert abs(repeated.cost - stepped.cost) / repeated.cost < 1e-6
+    assert not np.array_equal(repeated.iterations, stepped.iterations)
+
+
+def test_network_hessian_gauss_newton_same_solution(nh_build, pendulum):
+    """network_hessian 0 leaves the network's curvature out: other iterates, the same KKT point."""
+    with CController(nh_build) as exact, CController(nh_build) as gn:
+        assert gn.set_option("network_hessian", 0) == 0
+        x = np.array([0.0, 0.1, 0.05, 0.0])  # near upright: both converge from the cold start
+        u_exact, i_exact = exact(x)
+        u_gn, i_gn = gn(x)
+    assert i_exact.success and i_gn.success
+    np.testing.assert_allclose(u_gn, u_exact, rtol=1e-5, atol=1e-6)
+    assert i_gn.iterations != i_exact.iterations
