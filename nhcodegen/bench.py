@@ -79,18 +79,34 @@ def ipopt_floor(run: dict[str, Any]) -> dict[str, Any]:
             "functions_per_iteration_ms": float(np.median(fn[1:] / it[1:])) if ms.size > 1 else float("nan")}
 
 
+def by_iterations(run: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Median solve time of the steps after the first by their IPOPT iteration count: what one
+    solve costs at equal iterations, so a ratio can be split into iterations and cost per solve."""
+    ms, it = run["ms"][1:], run["iters"][1:]
+    return {str(k): {"steps": int((it == k).sum()), "median_ms": float(np.median(ms[it == k]))} for k in np.unique(it)}
+
+
 def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
     k = min(len(slow), len(fast))
     return float(np.median(slow[:k] / fast[:k])) if k else float("nan")
 
 
 def horizon_scaling(problem_ref: str, models: dict[int, str], out_dir: Path, steps: int) -> list[dict[str, Any]]:
-    """C baseline N against C NH (M, N - M), each N with its own network, one interleaved pair per N."""
+    """C baseline N against C NH (M, N - M), each N with its own network (M and N - M are the
+    network's, as its metadata records them), one interleaved pair per N."""
+    from .network import load_network
+
     problem = load_problem(problem_ref)
-    M, rows = problem.short_horizon, []
+    horizons = {}
+    for N, model in sorted(models.items()):  # every network checked before the first build
+        meta = load_network(model, kind="state", n_in=problem.nx + problem.n_p).metadata
+        M, tail = meta.get("horizon"), meta.get("tail")
+        if not isinstance(M, int) or not isinstance(tail, int) or M + tail != N:
+            raise NhError(f"--scaling {N}={model}: the network is for M = {M}, tail {tail}, not a full horizon of N = {N}")
+        horizons[N] = M
+    rows = []
     for N, model in sorted(models.items()):
-        if N <= M:
-            raise NhError(f"--scaling {N}: the full horizon must exceed the problem's M = {M}")
+        M = horizons[N]
         nh_dir, base_dir = out_dir / f"scaling_nh_{M}_{N - M}", out_dir / f"scaling_baseline_{N}"
         build(BuildSettings("nh", M, N - M, problem_ref, model), nh_dir)
         build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
@@ -99,9 +115,23 @@ def horizon_scaling(problem_ref: str, models: dict[int, str], out_dir: Path, ste
         row = {"N": N, "M": M, "model": model, "ratio": _ratio(runs["c_baseline"]["ms"], runs["c_nh"]["ms"])}
         for n, r in runs.items():
             row[n] = {"median_ms": float(np.median(r["ms"])), "iterations": r["iterations"], "cost": r["cost"],
-                      "feasible": r["feasible"], "floor_median_ms": ipopt_floor(r)["floor_ms"]["median"]}
+                      "feasible": r["feasible"], "floor_median_ms": ipopt_floor(r)["floor_ms"]["median"],
+                      "max_after_first_ms": solve_time_stats(r["ms"])["max_after_first"]}
         rows.append(row)
     return rows
+
+
+def format_scaling(rows: list[dict[str, Any]], steps: int) -> list[str]:
+    """The horizon-scaling table: medians over the closed loop, IPOPT floor in brackets."""
+    lines = [f"horizon scaling ({steps} steps, each N its own network; C medians in ms, IPOPT floor in brackets):",
+             f"  {'N':>4}{'M':>4}{'baseline':>18}{'nh':>18}{'iters b/nh':>13}{'baseline/nh':>13}{'J baseline':>12}{'J nh':>11}"]
+    for row in rows:
+        b, n = row["c_baseline"], row["c_nh"]
+        lines.append(f"  {row['N']:>4}{row['M']:>4}{b['median_ms']:>9.3f} ({b['floor_median_ms']:.3f})"
+                     f"{n['median_ms']:>9.3f} ({n['floor_median_ms']:.3f}){b['iterations']:>7}/{n['iterations']:<5}"
+                     f"{row['ratio']:>12.2f}x{b['cost']:>12.4f}{n['cost']:>11.4f}"
+                     + ("" if b["feasible"] and n["feasible"] else "  (infeasible)"))
+    return lines
 
 
 def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True,
@@ -175,7 +205,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
             runs = interleaved(problem, {slow: controllers[slow], fast: controllers[fast]}, steps)
             for n in ("c_nh", "c_baseline"):
                 if n in runs and n not in result["ipopt_floor"]:
-                    result["ipopt_floor"][n] = ipopt_floor(runs[n])
+                    result["ipopt_floor"][n] = {**ipopt_floor(runs[n]), "by_iterations": by_iterations(runs[n])}
             for n, r in runs.items():
                 result["closed_loops"].setdefault(n, {"solve_ms": solve_time_stats(r["ms"]), "iterations": r["iterations"],
                                                       "cost": r["cost"], "feasible": r["feasible"], "steps": r["steps"],
@@ -247,18 +277,17 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"{'IPOPT floor of ' + name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}"
                      f"{s['max_after_first']:>9.3f}   functions {100 * f['function_share']:.0f} % of the time; per iteration "
                      f"IPOPT {f['floor_per_iteration_ms']:.3f} + functions {f['functions_per_iteration_ms']:.3f} ms")
+    for name, f in r.get("ipopt_floor", {}).items():
+        if f.get("by_iterations"):
+            lines.append(f"{'by iterations ' + name:<24}" + ", ".join(
+                f"{k}: {v['median_ms']:.3f} ms ({v['steps']})" for k, v in sorted(f["by_iterations"].items(), key=lambda kv: int(kv[0]))[:6]))
     lines.append("(max>0: the largest solve after the cold first one; IPOPT floor: the solve time minus the time in the "
-                 "generated functions, i.e. the solve with free functions)")
+                 "generated functions, i.e. the solve with free functions; by iterations: the median solve of the steps after the "
+                 "first with that many IPOPT iterations (how many steps))")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
     if r.get("horizon_scaling"):
-        lines += ["", "horizon scaling (each N its own network; C medians in ms, IPOPT floor in brackets):",
-                  f"  {'N':>4}{'M':>4}{'baseline':>18}{'nh':>18}{'iters b/nh':>13}{'baseline/nh':>13}"]
-        for row in r["horizon_scaling"]:
-            b, n = row["c_baseline"], row["c_nh"]
-            lines.append(f"  {row['N']:>4}{row['M']:>4}{b['median_ms']:>9.3f} ({b['floor_median_ms']:.3f})"
-                         f"{n['median_ms']:>9.3f} ({n['floor_median_ms']:.3f}){b['iterations']:>7}/{n['iterations']:<5}"
-                         f"{row['ratio']:>12.2f}x")
+        lines += ["", *format_scaling(r["horizon_scaling"], r["steps"])]
     verdict = nh_verdict(r)
     if verdict:
         lines.append(verdict)
@@ -283,10 +312,14 @@ def nh_verdict(r: dict[str, Any]) -> str:
         return ""
     loops = r["closed_loops"]
     nh, base = floor["c_nh"], floor["c_baseline"]
+    same = sorted(set(nh.get("by_iterations", {})) & set(base.get("by_iterations", {})), key=int)
+    equal = "; at equal iterations (median ms): " + ", ".join(
+        f"{k}: baseline {base['by_iterations'][k]['median_ms']:.3f} vs nh {nh['by_iterations'][k]['median_ms']:.3f}"
+        for k in same[:3]) if same else ""
     return (f"NH is slower than the baseline here ({ratio:.2f}x): IPOPT iterations {loops['c_nh']['iterations']} vs "
             f"{loops['c_baseline']['iterations']}; per iteration IPOPT {nh['floor_per_iteration_ms']:.3f} vs "
             f"{base['floor_per_iteration_ms']:.3f} ms, functions {nh['functions_per_iteration_ms']:.3f} vs "
-            f"{base['functions_per_iteration_ms']:.3f} ms")
+            f"{base['functions_per_iteration_ms']:.3f} ms{equal}")
 
 
 def write(result: dict[str, Any], path: Path) -> None:

@@ -151,7 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--problem", default="pendulum", help="built-in name or model file: nh (M, N - M) against baseline N, the problem's horizons")
     p.add_argument("--model", default=None, help="state network of the nh controller (default: the shipped one)")
     p.add_argument("--scaling", default=None, metavar="N=MODEL,...",
-                   help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own network")
+                   help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own state "
+                   "network (M and N - M are the network's)")
+    p.add_argument("--scaling-only", action="store_true", help="only the --scaling table, none of the other figures")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="instead of the figures above: how late max_wall_time SECONDS acts, over --starts random states of the box")
     p.add_argument("--starts", type=int, default=10000, help="random states of --time-limit")
@@ -479,6 +481,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not sep or not n.strip().isdigit() or not path.strip():
             raise NhError(f"--scaling {item!r}: expected N=MODEL (a full horizon and its state network), comma separated")
         scaling[int(n)] = path.strip()
+    if args.scaling_only:
+        if not scaling:
+            raise NhError("--scaling-only: needs --scaling N=MODEL,...")
+        from .bench import format_scaling, horizon_scaling
+        from .build import check_output_path
+
+        out = Path(args.output).absolute()
+        check_output_path(out)
+        rows = horizon_scaling(args.problem, scaling, out, args.steps)
+        print(json.dumps({"steps": args.steps, "horizon_scaling": rows}) if args.json else "\n".join(format_scaling(rows, args.steps)))
+        return 0
     r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
               train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model, scaling=scaling or None)
     print(json.dumps(r) if args.json else format_table(r))

@@ -46,6 +46,21 @@ def test_bench_json_is_well_formed(tmp_path):
     assert "--steps 0" in text
 
 
+def test_scaling_only_takes_the_horizons_from_each_network(tmp_path):
+    shipped = REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz"
+    wrong = run_cli("bench", "--scaling-only", "--scaling", f"40={shipped}", "-o", tmp_path / "w")
+    assert wrong.returncode != 0 and "M = 8, tail 22, not a full horizon of N = 40" in wrong.stderr
+    assert not (tmp_path / "w").exists()  # refused before any build
+    assert "needs --scaling" in run_cli("bench", "--scaling-only", "-o", tmp_path / "n").stderr
+    proc = run_cli("bench", "--scaling-only", "--scaling", f"30={shipped}", "--steps", 6, "-o", tmp_path / "s", "--json",
+                   check=True)
+    (row,) = json.loads(proc.stdout)["horizon_scaling"]
+    assert (row["N"], row["M"]) == (30, 8) and row["ratio"] > 0
+    for name in ("c_baseline", "c_nh"):
+        assert row[name]["feasible"] and row[name]["iterations"] > 0 and 0 < row[name]["floor_median_ms"] <= row[name]["median_ms"]
+    assert row["c_nh"]["cost"] != row["c_baseline"]["cost"]
+
+
 @pytest.fixture(scope="module")
 def time_limit_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("time_limit") / "tl"
@@ -90,3 +105,18 @@ def test_time_limit_figures_when_every_solve_was_switched_out():
     assert bench._unswitched(empty, empty, empty) == {"solves": 0} and bench._stalls(empty) == {"units": 0}
     assert "every solve was switched out" in bench._format_unswitched({"unswitched": {"solves": 0}, "switched_out": 7})
     assert "no unit of work ran without a context switch" in bench._format_stalls({"units": 0})
+
+
+def test_verdict_splits_a_slower_nh_into_iterations_and_cost_per_solve():
+    from nhcodegen.bench import by_iterations, nh_verdict
+
+    runs = {"c_nh": {"ms": np.array([9.0, 0.3, 0.3, 0.2]), "iters": np.array([20, 2, 2, 1])},
+            "c_baseline": {"ms": np.array([9.0, 0.25, 0.26, 0.4]), "iters": np.array([20, 1, 1, 2])}}
+    floor = {n: {"floor_per_iteration_ms": 0.1, "functions_per_iteration_ms": 0.02, "by_iterations": by_iterations(r)}
+             for n, r in runs.items()}
+    assert floor["c_nh"]["by_iterations"] == {"1": {"steps": 1, "median_ms": 0.2}, "2": {"steps": 2, "median_ms": 0.3}}
+    r = {"ratios": {"c_baseline_over_c_nh": 0.9}, "ipopt_floor": floor,
+         "closed_loops": {"c_nh": {"iterations": 25}, "c_baseline": {"iterations": 24}}}
+    line = nh_verdict(r)
+    assert "0.90x" in line and "1: baseline 0.255 vs nh 0.200, 2: baseline 0.400 vs nh 0.300" in line
+    assert nh_verdict({**r, "ratios": {"c_baseline_over_c_nh": 1.2}}) == ""
