@@ -17,7 +17,7 @@ import sys
 
 from nhcodegen.errors import NhError
 from nhcodegen.network import load_network
-from nhcodegen.problem import Problem
+from nhcodegen.problem import Problem, load_problem
 from nhcodegen.train import anchor_at_reference
 
 
@@ -25,12 +25,19 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("network", help="state network file written by nhcodegen train")
     parser.add_argument("output", help="anchored network file to write")
+    parser.add_argument("--problem", default=None, help="built-in name or model file, for a network whose metadata does "
+                        "not embed its problem (default: the embedded one)")
     args = parser.parse_args(argv)
     try:
         net = load_network(args.network, kind="state")
         if "anchor" in net.metadata:
             raise NhError(f"network file {args.network}: already anchored")
-        problem = Problem.from_description(net.metadata["problem_description"])
+        if args.problem is not None:
+            problem = load_problem(args.problem)
+        elif "problem_description" in net.metadata:
+            problem = Problem.from_description(net.metadata["problem_description"])
+        else:
+            raise NhError(f"network file {args.network}: its metadata does not embed its problem; pass --problem")
         shift = anchor_at_reference(net, problem)
     except NhError as exc:
         print(f"error: {exc}", file=sys.stderr)
