@@ -161,7 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--problem", default="pendulum", help="built-in name or model file: nh (M, N - M) against baseline N, the problem's horizons")
     p.add_argument("--model", default=None, help="state network of the nh controller (default: the shipped one)")
     p.add_argument("--scaling", default=None, metavar="N=MODEL,...",
-                   help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own network")
+                   help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own state "
+                   "network (M and N - M are the network's)")
+    p.add_argument("--scaling-only", action="store_true", help="only the --scaling table, none of the other figures")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="instead of the figures above: how late max_wall_time SECONDS acts, over --starts random states of the box")
     p.add_argument("--starts", type=int, default=10000, help="random states of --time-limit")
@@ -198,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", default="32,32,32", help="hidden layer widths, comma separated (tanh)")
     p.add_argument("--batch-size", type=int, default=512, help="mini-batch size")
     p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (cosine decay to 1e-5)")
+    p.add_argument("--anchor", action="store_true", help="state networks: shift the output so that x_ref maps exactly "
+                   "onto the tail x_ref, ..., x_ref (the closed loop's rest then needs no extra IPOPT iteration)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", default="models", help="output directory")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -494,6 +498,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not sep or not n.strip().isdigit() or not path.strip():
             raise NhError(f"--scaling {item!r}: expected N=MODEL (a full horizon and its state network), comma separated")
         scaling[int(n)] = path.strip()
+    if args.scaling_only:
+        if not scaling:
+            raise NhError("--scaling-only: needs --scaling N=MODEL,...")
+        from .bench import format_scaling, horizon_scaling
+        from .build import check_output_path
+
+        out = Path(args.output).absolute()
+        check_output_path(out)
+        rows = horizon_scaling(args.problem, scaling, out, args.steps)
+        print(json.dumps({"steps": args.steps, "horizon_scaling": rows}) if args.json else "\n".join(format_scaling(rows, args.steps)))
+        return 0
     r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
               train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model, scaling=scaling or None)
     print(json.dumps(r) if args.json else format_table(r))
@@ -540,7 +555,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         hidden = tuple(int(h) for h in args.hidden.split(","))
     except ValueError:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
-    spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr)
+    spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr, anchor=args.anchor)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
                    progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:
