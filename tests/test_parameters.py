@@ -297,7 +297,7 @@ def test_setpoint_step_response_of_the_shipped_network(setpoint, setpoint_nh_bui
     """Swing-up from hanging, then p_ref 0 -> 0.5 m at t = 3 s: at t = 6 s the pole is upright
     (|theta| < 0.05) and the cart within CART_TOL = 0.02 m of 0.5 m, in Python and in C (through
     the CLI, with its plot), and J is within 5 % of the N = 30 baseline's on the same schedule
-    (the shipped network: cart at 0.5112 m, J 3.3 % below the baseline's, docs/parameters.md)."""
+    (the shipped network: cart at 0.5103 m, J 1.6 % below the baseline's, docs/parameters.md)."""
     from nhcodegen.controllers import PythonMPC, make_python_controller
     from nhcodegen.network import load_network
     from nhcodegen.ocp import OCP, OCPSpec
@@ -319,6 +319,53 @@ def test_setpoint_step_response_of_the_shipped_network(setpoint, setpoint_nh_bui
     assert c["feasible"] and c["final_parameters"] == {"p_ref": 0.5} and png.stat().st_size > 10_000
     assert abs(c["final_state"][0] - 0.5) < CART_TOL and abs(c["final_state"][1]) < 0.05
     assert abs(c["cost"] - loop.cost) <= 1e-4 * loop.cost  # C equals Python
+
+
+def test_dagger_tail_problem_gives_phi_gammas_tail(setpoint):
+    """scripts/dagger.py labels a planned x_M with the optimum of its tail problem (Phi_gamma's last
+    T stages, all tightened): from the x_M of a Phi_gamma optimum it is that optimum's tail (the
+    principle of optimality), at a setpoint away from the nominal one. Seeded start."""
+    import importlib.util
+
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.ocp import OCP, OCPSpec
+
+    spec = importlib.util.spec_from_file_location("dagger", REPO / "scripts" / "dagger.py")
+    dagger = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(dagger)
+    M, T, gamma, p = 4, 10, 0.25, np.array([0.6])
+    x0 = np.random.default_rng(SEED).uniform(-0.1, 0.1, 4)  # near upright, 0.6 m from the setpoint
+    print("seed", SEED, "x0", x0)
+    phi = PythonMPC(OCP(setpoint, OCPSpec("phi_gamma", M, T, gamma)))
+    sol, info = phi.solve(x0, None, p)
+    assert info.success
+    X = phi.ocp.states(np.asarray(sol["x"]).reshape(-1), p)
+    tail = dagger._tail_problem(setpoint, T, gamma)
+    assert np.all(tail.ocp.lbw[tail.ocp.x_index[1]] == setpoint.x_lb + gamma)  # stage 1 is tightened too
+    sol_t, info_t = tail.solve(X[M], None, p)
+    assert info_t.success
+    X_t = tail.ocp.states(np.asarray(sol_t["x"]).reshape(-1), p)
+    np.testing.assert_allclose(X_t[1:], X[M + 1:], atol=1e-4)
+    assert np.abs(X[M + 1:, 0] - X[M, 0]).max() > 0.01  # a tail that moves, not a trivial one
+
+
+# steps from 0 across the box that the shipped network settles at by t = 12 s (the step at 3 s);
+# after a step to 1 m it stays near 0 m (docs/parameters.md: not met)
+SWEEP_REACHED = (-1.0, -0.75, -0.5, -0.25, 0.25, 0.5, 0.75)
+
+
+def test_setpoint_steps_across_the_box_in_c(setpoint, setpoint_nh_build):
+    """Steps of p_ref from 0 at t = 3 s to values across its box, the C controller with the shipped
+    network, 600 steps: each loop ends with the cart within 0.03 m of its setpoint and the pole
+    upright (the network shipped before stayed near 0.05 and 0.11 m after the steps to 0.75... 1 m)."""
+    from nhcodegen.bind import CController
+    from nhcodegen.simulate import run_closed_loop
+
+    with CController(setpoint_nh_build) as c:
+        for p_ref in SWEEP_REACHED:
+            loop = run_closed_loop(setpoint, c, steps=600, schedule=parse_schedule(f"p_ref={p_ref}@3", setpoint))
+            x = loop.states[-1]
+            assert loop.feasible and abs(x[0] - p_ref) < 0.03 and abs(x[1]) < 0.05, (p_ref, x)
 
 
 def test_mass_network_generalises_over_its_box():
