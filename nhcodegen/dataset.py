@@ -43,7 +43,7 @@ import numpy as np
 
 from .errors import NhError
 from .files import arrays_digest, ensure_writable_dir, savez_deterministic, user_cache
-from .parallel import map_with_progress
+from .parallel import map_with_progress, progress_bar
 from .problem import Problem, as_problem, load_problem, problem_label
 
 FORMAT = "nhcodegen-dataset"
@@ -247,13 +247,15 @@ def _run_offpath(args: tuple[np.ndarray, np.ndarray | None]) -> dict[str, np.nda
             U.append(inputs)
             keep.append(i)
             iters.append(info.iterations)
-        if queue is not None:
-            queue.put(1)
+        if queue is not None and (i % 20 == 19 or i == len(states) - 1):  # batched, as the chains' messages
+            queue.put(i % 20 + 1)
     return {"X": X, "U": U, "kept": np.array(keep, dtype=np.int64), "iterations": np.array(iters, dtype=np.int64)}
 
 
 def _offpath_draws(spec: DataSpec, problem: Problem, data: dict[str, np.ndarray], seq: np.random.SeedSequence):
-    """The off-path states of one split: sources, perturbation half-widths, perturbed states."""
+    """The off-path states of one split: sources, perturbation half-widths, perturbed states.
+    A state pushed past the box is clipped onto its face; from there the tightened tail is
+    often infeasible, and such draws end among the dropped failures."""
     rng = np.random.default_rng(seq)
     n = len(data["X"])
     k = int(round(spec.offpath_ratio * n))
@@ -277,18 +279,10 @@ def _offpath(spec: DataSpec, problem: Problem, splits: dict[str, dict[str, np.nd
             sel = slice(start, start + SAMPLES_PER_CHAIN)
             params = splits[split]["P"][source[sel]] if problem.n_p else None
             jobs.append((split, start, (states[sel], params)))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(len(d[2]) for d in draws.values()), desc="off-path", unit="sample", smoothing=0.05)
-    try:
+    with progress_bar(progress, sum(len(d[2]) for d in draws.values()), "off-path", "sample", smoothing=0.05) as bar:
         results = map_with_progress(_run_offpath, [job for _, _, job in jobs], workers=workers, scheduler=scheduler,
                                     initializer=_worker_init, initargs=(tail_spec, problem, tail_build),
                                     on_message=bar.update if bar else None)
-    finally:
-        if bar:
-            bar.close()
     out: dict[str, dict[str, np.ndarray]] = {}
     for split, (source, spread, _) in draws.items():
         rows = [(start, r) for (s, start, _), r in zip(jobs, results) if s == split]
@@ -332,18 +326,10 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
             jobs.append((split, (size, child, len(jobs))))
     t0 = time.perf_counter()
     total = spec.samples + spec.val
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc="datagen", unit="sample", smoothing=0.05)
-    try:
+    with progress_bar(progress, total, "datagen", "sample", smoothing=0.05) as bar:
         results = map_with_progress(_run_chain, [job for _, job in jobs], workers=workers, scheduler=scheduler,
                                     initializer=_worker_init,
                                     initargs=(spec, problem, engine_build), on_message=bar.update if bar else None)
-    finally:
-        if bar:
-            bar.close()
 
     splits: dict[str, dict[str, np.ndarray]] = {}
     for split in ("train", "val"):
@@ -374,14 +360,16 @@ def generate(spec: DataSpec, out: Path, *, workers: int | None = None, progress:
         for k, v in data.items():
             arrays[f"{split}_{k}"] = v
     failures = int(sum(int(r["failures"]) for r in results))
-    stats = {
+    stats = {  # failures, solves, iterations and fresh starts of the chains; the off-path solves apart
         "failures": failures,
         "solves": int(total + failures),
         "iterations_mean": float(np.mean(np.concatenate([d["iterations"] for d in splits.values()]))),
         "fresh_fraction": float(np.mean(np.concatenate([d["fresh"] for d in splits.values()]))),
         "chains": len(jobs),
         **({"offpath_samples": int(sum(len(d["source"]) for d in offpath.values())),
-            "offpath_failures": int(sum(int(d["drawn"]) - len(d["source"]) for d in offpath.values()))} if offpath else {}),
+            "offpath_failures": int(sum(int(d["drawn"]) - len(d["source"]) for d in offpath.values())),
+            "offpath_iterations_mean": float(np.mean(np.concatenate([d["iterations"] for d in offpath.values()])))}
+           if offpath else {}),
         "max_tail_excess_over_tightened_box": worst,
         "engine": engine,
     }

@@ -98,7 +98,7 @@ class OCPSpec:
         # phi_gamma with M = 0 is the tail's own problem (every stage tightened): it labels off-path states
         least = 0 if self.controller == "phi_gamma" else 1
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < least:
-            raise NhError(f"horizon {self.horizon}: must be a positive integer", args_named=("horizon",))
+            raise NhError(f"horizon {self.horizon}: must be an integer >= {least}", args_named=("horizon",))
         if isinstance(self.tail, bool) or not isinstance(self.tail, (int, np.integer)) or self.tail < 0:
             raise NhError(f"tail {self.tail}: must be a non-negative integer", args_named=("tail",))
         needs_tail = variant.needs_tail

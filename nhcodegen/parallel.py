@@ -37,7 +37,7 @@ import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from queue import Empty
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from .errors import NhError
 
@@ -283,6 +283,21 @@ class DaskRunner:
 def open_runner(workers: int | None = None, scheduler: str | None = None) -> LocalRunner | DaskRunner:
     """The runner of ``--scheduler ADDRESS`` if given, else of ``--workers N`` (default: all cores)."""
     return DaskRunner(scheduler) if scheduler else LocalRunner(workers)
+
+
+@contextlib.contextmanager
+def progress_bar(enabled: bool, total: int, desc: str, unit: str, **options: Any) -> Iterator[Any]:
+    """A tqdm bar (None when ``enabled`` is false), closed however the block ends."""
+    if not enabled:
+        yield None
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit=unit, **options)
+    try:
+        yield bar
+    finally:
+        bar.close()
 
 
 def map_with_progress(fn: Callable[[Any], Any], jobs: Sequence[Any], *, workers: int | None = None,

@@ -179,7 +179,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
     """Every controller from every start; ``records``: JSON lines file, one line per (start, controller);
     ``schedule``: one parameter schedule for every start (default: parameters drawn per start).
     The starts run on ``workers`` local processes or on the Dask cluster at ``scheduler``."""
-    from .parallel import open_runner
+    from .parallel import open_runner, progress_bar
 
     x0s = initial_states(problem, starts, seed)
     schedule_steps = () if schedule is None else schedule.steps
@@ -187,20 +187,11 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
     steps = problem.steps if steps is None else steps
     names = list(specs)
     workers = max(1, min(starts, workers or os.cpu_count() or 1))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=starts * len(names), desc="robustness", unit="run")
-    try:
-        with open_runner(workers, scheduler) as runner:
-            workers, where = runner.workers, runner.description
-            results = runner.map(_run_job, range(starts), initializer=_init,
-                                 initargs=(problem_spec, [specs[n] for n in names], x0s, steps, p0s, schedule_steps),
-                                 on_message=bar.update if bar else None)
-    finally:
-        if bar:
-            bar.close()
+    with progress_bar(progress, starts * len(names), "robustness", "run") as bar, open_runner(workers, scheduler) as runner:
+        workers, where = runner.workers, runner.description
+        results = runner.map(_run_job, range(starts), initializer=_init,
+                             initargs=(problem_spec, [specs[n] for n in names], x0s, steps, p0s, schedule_steps),
+                             on_message=bar.update if bar else None)
     per = {name: [res[j] for res in results] for j, name in enumerate(names)}
     if records is not None:
         from .files import write_text_atomic

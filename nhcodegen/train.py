@@ -180,13 +180,22 @@ def evaluate(net: MLP, problem: Problem, data: Dataset, kind: str, gamma: float)
     metrics: dict[str, Any] = {"r2_val": r2_score(yv, pred), "mse_val": float(np.mean((yv - pred) ** 2))}
     xt, yt = features_labels(problem, data, kind, "train")
     metrics["r2_train"] = r2_score(yt, net(xt))
+    n_chains = len(data.split("val")[0])
+    offpath = len(yv) - n_chains if kind != "imitation" else 0  # tails() puts the off-path samples last
+    if offpath:
+        metrics["val_offpath_samples"] = offpath
+        metrics["r2_val_chains"] = r2_score(yv[:n_chains], pred[:n_chains])
     if kind == "state":
         err = np.abs(pred - yv).max(axis=1)  # infinity norm per sample
         metrics.update(assumption1_max_inf_error=float(err.max()), assumption1_gamma=gamma,
                        assumption1_fraction_within_gamma=float(np.mean(err < gamma)),
                        assumption1_holds_on_val=bool(err.max() < gamma))
+        if offpath:  # the chains alone: comparable with a data set made without off-path samples
+            metrics.update(assumption1_max_inf_error_chains=float(err[:n_chains].max()),
+                           assumption1_fraction_within_gamma_chains=float(np.mean(err[:n_chains] < gamma)))
     if problem.n_p:  # over the parameter box: the same figures per quarter of each parameter's range
-        metrics["over_parameters"] = parameter_box_metrics(problem, data.parameters("val"), yv, pred, kind, gamma)
+        # the features end with each sample's parameters, off-path samples included
+        metrics["over_parameters"] = parameter_box_metrics(problem, xv[:, -problem.n_p:], yv, pred, kind, gamma)
     return metrics
 
 

@@ -136,6 +136,17 @@ def test_offpath_states_are_labelled_by_the_tail_problem(tmp_path, model):
         states, _, info = engine.solve(X[i, M], True, None if P is None else P[i])
         assert info.success
         np.testing.assert_allclose(states, X[i, M:], atol=2e-4)
+    # the validation metrics count the off-path samples, and apart the chains alone
+    from nhcodegen.train import TrainSpec, evaluate, fit
+
+    net = fit(x, y, TrainSpec("state", 1, (8,)), 0, None)
+    metrics = evaluate(net, problem, data, "state", gamma)
+    n_val_off = len(data.arrays["val_offpath_X"])
+    assert metrics["val_offpath_samples"] == n_val_off > 0
+    assert metrics["assumption1_max_inf_error"] >= metrics["assumption1_max_inf_error_chains"]
+    if problem.n_p:
+        for rows in metrics["over_parameters"].values():
+            assert sum(r["samples"] for r in rows) == 10 + n_val_off
 
 
 def test_offpath_off_keeps_the_file_and_bad_settings_are_refused(tmp_path):
@@ -144,9 +155,65 @@ def test_offpath_off_keeps_the_file_and_bad_settings_are_refused(tmp_path):
     b = generate(DataSpec("pendulum", 8, 22, 0.25, 20, 0, OFFPATH_SEED, offpath_ratio=0.0, offpath_spread=(0.5,)),
                  tmp_path / "b.npz", workers=1, progress=False)
     assert a["content_hash"] == b["content_hash"] and "offpath_ratio" not in load_dataset(tmp_path / "a.npz").meta
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    # with off-path samples the chains are those of before, sample for sample
+    generate(DataSpec("pendulum", 8, 22, 0.25, 20, 0, OFFPATH_SEED, offpath_ratio=0.5), tmp_path / "c.npz", workers=1,
+             progress=False)
+    c = load_dataset(tmp_path / "c.npz")
+    np.testing.assert_array_equal(c.arrays["train_X"], load_dataset(tmp_path / "a.npz").arrays["train_X"])
+    assert len(c.arrays["train_offpath_X"]) > 0
     for bad, fragment in (({"offpath_ratio": -1.0}, "^offpath_ratio -1.0: must be in"),
                           ({"offpath_ratio": 1.0, "offpath_spread": (0.0,)}, r"^offpath_spread \[0.0\]: give"),
                           ({"offpath_ratio": 1.0, "offpath_spread": ()}, r"^offpath_spread \[\]: give")):
         with pytest.raises(NhError, match=fragment):
             generate(DataSpec("pendulum", 8, 22, 0.25, 10, 0, 0, **bad), tmp_path / "x.npz", workers=1, progress=False)
         assert not (tmp_path / "x.npz").exists()
+
+
+def test_offpath_labels_stay_aligned_when_solves_fail(tmp_path, monkeypatch):
+    """Every third tail-problem solve fails: the kept labels are exactly the other draws, each
+    starting at its own perturbed state and pointing at its own source sample."""
+    from types import SimpleNamespace
+
+    from nhcodegen import dataset
+    from nhcodegen.problem import load_problem
+
+    original, calls = dataset.PythonEngine.solve, {"tail": 0}
+
+    def flaky(self, x, fresh, params=None):
+        if self.ocp.spec.horizon == 0:
+            calls["tail"] += 1
+            if calls["tail"] % 3 == 0:
+                return None, None, SimpleNamespace(success=False, iterations=0)
+        return original(self, x, fresh, params)
+
+    monkeypatch.setattr(dataset.PythonEngine, "solve", flaky)
+    print(f"seed {OFFPATH_SEED}")
+    spec = DataSpec("pendulum", 8, 22, 0.25, 24, 0, OFFPATH_SEED, offpath_ratio=1.0, offpath_spread=(0.05, 0.2))
+    result = generate(spec, tmp_path / "f.npz", workers=1, progress=False)
+    data = load_dataset(tmp_path / "f.npz")
+    # the draws, as datagen makes them: the off-path streams follow the chains' two
+    root = np.random.SeedSequence(OFFPATH_SEED)
+    root.spawn(2)
+    source, spread, states = dataset._offpath_draws(spec, load_problem("pendulum"), {"X": data.split("train")[0]},
+                                                    root.spawn(2)[0])
+    kept = [i for i in range(len(states)) if (i + 1) % 3]
+    assert calls["tail"] == len(states) == 24 and result["offpath_failures"] == 8
+    np.testing.assert_array_equal(data.arrays["train_offpath_source"], source[kept])
+    np.testing.assert_array_equal(data.arrays["train_offpath_spread"], spread[kept])
+    np.testing.assert_allclose(data.arrays["train_offpath_X"][:, 0], states[kept], atol=1e-9)
+    assert int(data.arrays["train_offpath_drawn"]) == 24
+
+
+def test_offpath_c_engine_gives_the_python_engines_labels(tmp_path, monkeypatch):
+    """The tail problem (Phi_gamma with M = 0) generated in C labels the same off-path states as Python."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    print(f"seed {OFFPATH_SEED}")
+    spec = DataSpec("pendulum", 8, 22, 0.25, 20, 0, OFFPATH_SEED, offpath_ratio=1.0, offpath_spread=(0.05,))
+    generate(spec, tmp_path / "py.npz", workers=1, progress=False)
+    generate(spec, tmp_path / "c.npz", workers=1, progress=False, engine="c")
+    a, b = load_dataset(tmp_path / "py.npz"), load_dataset(tmp_path / "c.npz")
+    np.testing.assert_array_equal(a.arrays["train_offpath_source"], b.arrays["train_offpath_source"])
+    assert len(a.arrays["train_offpath_X"]) >= 15
+    np.testing.assert_allclose(b.arrays["train_offpath_X"], a.arrays["train_offpath_X"], atol=1e-3)
+    np.testing.assert_allclose(b.arrays["train_offpath_U"], a.arrays["train_offpath_U"], atol=1e-2)
