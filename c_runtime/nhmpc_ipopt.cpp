@@ -415,6 +415,16 @@ int nhmpc_ipopt_set_lazy(nhmpc_ipopt *s, int on) {
     return 1;
 }
 
+int nhmpc_ipopt_forget(nhmpc_ipopt *s) {
+    if (s == nullptr) return 0;
+    s->rows_needed = false;
+    // ReOptimizeTNLP keeps what IPOPT derived at the first solve (the NLP scaling among it),
+    // so the next solve sets IPOPT up again, as the first one did
+    if (s->solved_once) s->solved_once = !s->app->Options()->SetStringValue("warm_start_same_structure", "no");
+    if (s->relaxed != nullptr) nhmpc_ipopt_forget(s->relaxed);
+    return 1;
+}
+
 int nhmpc_ipopt_solve(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals,
                       double *objective, int *iterations, nhmpc_time_checks *checks) {
     nhmpc_time_checks own_checks;

@@ -85,6 +85,10 @@ int nhmpc_ipopt_solve(nhmpc_ipopt *solver, double *x, double *mult_g, double *z_
 int nhmpc_ipopt_add_relaxed(nhmpc_ipopt *solver, const nhmpc_nlp *relaxed);
 int nhmpc_ipopt_set_lazy(nhmpc_ipopt *solver, int on);
 
+/* Forget what earlier solves left in the handle (IPOPT's structures and scaling, whether the
+ * tail rows are needed), so the next solve runs as a new handle's first one would. 1 on success, 0 for NULL. */
+int nhmpc_ipopt_forget(nhmpc_ipopt *solver);
+
 /* Wall-clock seconds the last solve spent inside the NLP callbacks (the generated functions);
  * the rest of its time is IPOPT's own (the "IPOPT floor": the solve with free functions). */
 double nhmpc_ipopt_callback_time(const nhmpc_ipopt *solver);

@@ -134,3 +134,28 @@ def nh_python_loop(tmp_path_factory):
 def pytest_report_header(config):
     return ("randomised tests use fixed seeds (in each test; the fuzz gate: tests/test_reliability.py FUZZ_SEED); "
             "no assertion depends on wall-clock time")
+
+
+RESET_SEED = 23
+
+
+def assert_reset_is_a_new_handle(build_dir, problem, steps: int = 40) -> None:
+    """A closed loop after another one and a reset equals the same loop on a new handle, bit for
+    bit: nothing an earlier run left in the handle (warm start, solver set-up, scaling) leaks."""
+    import numpy as np
+
+    from nhcodegen.bind import CController
+    from nhcodegen.simulate import run_closed_loop
+
+    rng = np.random.default_rng(RESET_SEED)
+    print(f"seed {RESET_SEED}")
+    lo, hi = problem.sample_center - problem.sample_halfwidth, problem.sample_center + problem.sample_halfwidth
+    x_a, x_b = rng.uniform(lo, hi), rng.uniform(lo, hi)
+    with CController(build_dir) as fresh:
+        alone = run_closed_loop(problem, fresh, steps=steps, x_init=x_a, stop_on_failure=False)
+    with CController(build_dir) as used:
+        run_closed_loop(problem, used, steps=steps, x_init=x_b, stop_on_failure=False)
+        again = run_closed_loop(problem, used, steps=steps, x_init=x_a, stop_on_failure=False)
+    assert alone.iterations.sum() > 0
+    np.testing.assert_array_equal(again.states, alone.states)
+    np.testing.assert_array_equal(again.iterations, alone.iterations)

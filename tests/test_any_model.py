@@ -204,3 +204,10 @@ def test_link_line_from_the_build_and_cmake_route(pipeline, quad, tmp_path):
     assert "examples/firmware skipped" in conf.stdout and "planar_quadrotor" in conf.stdout
     targets = subprocess.run(["cmake", "--build", str(tmp_path / "cm"), "--target", "help"], capture_output=True, text=True).stdout
     assert "main_nhmpc" in targets and "firmware_pendulum" not in targets
+
+
+def test_reset_leaves_nothing_of_the_run_before(pipeline, quad):
+    from conftest import assert_reset_is_a_new_handle
+
+    work, _, _ = pipeline
+    assert_reset_is_a_new_handle(work / "nh", quad)

@@ -312,3 +312,9 @@ def test_network_hessian_gauss_newton_same_solution(nh_build, pendulum):
     assert i_exact.success and i_gn.success
     np.testing.assert_allclose(u_gn, u_exact, rtol=1e-5, atol=1e-6)
     assert i_gn.iterations != i_exact.iterations
+
+
+def test_reset_leaves_nothing_of_the_run_before(nh_build, pendulum):
+    from conftest import assert_reset_is_a_new_handle
+
+    assert_reset_is_a_new_handle(nh_build, pendulum)

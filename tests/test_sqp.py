@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 from nhcodegen.bind import CController
 from nhcodegen.simulate import run_closed_loop
 
@@ -228,3 +228,11 @@ def test_static_workspace_build_needs_only_libm_and_string_functions(nh_rti, tmp
         undefined |= {line.split()[-1] for line in nm.splitlines() if line.split()[:1] == ["U"]}
     external = {u for u in undefined if not u.startswith("nhmpc_")}
     assert external <= {"memcpy", "memset", "strcmp", "sqrt", "sin", "cos", "sincos", "tanh", "fabs"}, external
+
+
+def test_rti_reset_leaves_nothing_of_the_run_before(nh_rti, quad_rti, pendulum):
+    from conftest import assert_reset_is_a_new_handle
+    from nhcodegen.problem import load_problem
+
+    assert_reset_is_a_new_handle(nh_rti, pendulum)
+    assert_reset_is_a_new_handle(quad_rti, load_problem(str(REPO / "examples" / "models" / "planar_quadrotor.py")))
