@@ -178,12 +178,16 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "max(1, |f(w + d)|) is at most this, phi = f + nu |viol|_1 the merit at the new iterate (nu the QP's "
                   "largest multiplier), q the QP's objective plus f(w)", default=1e-4, solvers=_SQP_FAMILY,
                   solver_defaults=((SOLVER_SQP, 1e-5),)),
-    # measured (docs/performance.md): RTI keeps Gauss-Newton (one convex QP per solve, bounded); SQP to
-    # convergence takes the exact Hessian (3-4 iterations against 13-50 with Gauss-Newton on the swing-up)
-    RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "1: the Hessian of the Lagrangian (with the network's "
-                  "curvature), a step whose QP the Riccati recursion finds non-convex taking Gauss-Newton; "
-                  "0: Gauss-Newton (the objective's Hessian, the network's curvature dropped; always convex)",
-                  integer=True, default=0, solvers=_SQP_FAMILY, solver_defaults=((SOLVER_SQP, 1.0),)),
+    # measured (docs/performance.md): a solve to convergence takes the exact Hessian (3-4 iterations
+    # against 13-50 with Gauss-Newton on the swing-up; with Gauss-Newton the RTI controller's cold
+    # first solve of the shipped pendulum network did not converge in 50); the real-time-iteration
+    # steps stay Gauss-Newton whatever this says (one convex QP per step, bounded)
+    RuntimeOption("exact_hessian", 0, 1, APPLY_SQP_INT, "the steps of a solve to convergence (an SQP solve after its "
+                  "real-time-iteration phase, an RTI controller's cold first solve): 1: the Hessian of the Lagrangian "
+                  "(with the network's curvature), a step whose QP the Riccati recursion finds non-convex taking "
+                  "Gauss-Newton; 0: Gauss-Newton (the objective's Hessian, the network's curvature dropped; always "
+                  "convex). Real-time-iteration steps are Gauss-Newton either way",
+                  integer=True, default=1, solvers=_SQP_FAMILY),
     # measured (docs/performance.md, section 6): fewer iterations on the torque pendulum, more on the
     # pendulum and the quadrotor, so not the default
     RuntimeOption("warm_start_extend", 0, 1, APPLY_WARM_EXTEND, "the last stage of the shifted warm start: 0 repeats "

@@ -417,7 +417,9 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
             xs, us = c.predicted()
             w_c = _w_of(ocp, xs[:ocp.M + 1], us)
             xp = project_x0(problem, x)
-            if (solver == "rti" or info.iterations == 1) and w_prev is not None and not exact:
+            # a warm RTI solve is Gauss-Newton steps whatever exact_hessian says; an SQP solve of one step too
+            # unless that step was exact
+            if w_prev is not None and (solver == "rti" or (info.iterations == 1 and not exact)):
                 # the C solve's steps again (an RTI solve takes 1 to rti_max_iter), each QP by qpsol at
                 # the Python iterate: the last one's solution against the C plan; and whether the
                 # model error agrees with the C controller's choice to stop there
