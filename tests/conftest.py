@@ -159,3 +159,29 @@ def assert_reset_is_a_new_handle(build_dir, problem, steps: int = 40) -> None:
     assert alone.iterations.sum() > 0
     np.testing.assert_array_equal(again.states, alone.states)
     np.testing.assert_array_equal(again.iterations, alone.iterations)
+
+
+NARROW_TRACK = """import dataclasses
+from nhcodegen.problems.pendulum import problem as pendulum
+
+
+def problem():
+    p = pendulum()
+    return dataclasses.replace(p, name="narrow_track", x_lb=[-1.2, *list(p.x_lb)[1:]], x_ub=[1.2, *list(p.x_ub)[1:]])
+"""
+
+
+def narrow_track(directory):
+    """The pendulum on a track of |p| <= 1.2 (its tail predictions leave the box, so tail bounds
+    act), with the shipped pendulum network relabelled for it: the same dynamics, costs and
+    horizons, only the box differs, so the network is the pendulum's own. Returns the model file
+    and the network file."""
+    from nhcodegen.network import load_network
+    from nhcodegen.problem import load_problem
+
+    model = directory / "narrow_track.py"
+    model.write_text(NARROW_TRACK)
+    problem = load_problem(str(model))
+    net = load_network(REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz", kind="state")
+    net.metadata.update(problem=problem.name, problem_digest=problem.digest(), problem_description=problem.describe())
+    return model, net.save(directory / "narrow_track_state_8_22.npz")

@@ -242,16 +242,6 @@ def test_stray_ipopt_opt_in_the_working_directory_is_ignored(short_build, tmp_pa
         assert proc.stderr.strip() == "" and not (tmp_path / "leaked.txt").exists()
 
 
-NARROW_TRACK = """import dataclasses
-from nhcodegen.problems.pendulum import problem as pendulum
-
-
-def problem():
-    p = pendulum()
-    return dataclasses.replace(p, name="narrow_track", x_lb=[-1.2, *list(p.x_lb)[1:]], x_ub=[1.2, *list(p.x_ub)[1:]])
-"""
-
-
 def _loop(problem, c, steps):
     from nhcodegen.bench import interleaved
 
@@ -267,11 +257,11 @@ def test_lazy_tail_bounds_same_closed_loop(nh_build, tmp_path, narrow):
 
     build_dir, problem = nh_build, load_problem("pendulum")
     if narrow:
-        model = tmp_path / "narrow_track.py"
-        model.write_text(NARROW_TRACK)
+        from conftest import narrow_track
+
+        model, network = narrow_track(tmp_path)
         build_dir = tmp_path / "nh_narrow"
-        run_cli("build", "--problem", model, "--horizon", 8, "--tail", 22, "--model",
-                REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz", "-o", build_dir, check=True)
+        run_cli("build", "--problem", model, "--horizon", 8, "--tail", 22, "--model", network, "-o", build_dir, check=True)
         problem = load_problem(str(model))
     steps = 60
     with CController(build_dir) as lazy, CController(build_dir) as rows:
