@@ -48,14 +48,11 @@ _W: dict = {}
 
 def _tail_problem(problem, tail: int, gamma: float):
     """The tail problem: T stages from a given x_M, every one tightened by gamma (Phi_gamma's
-    last T stages; Phi_gamma with a horizon of 1 leaves stage 1 untightened, so it is here)."""
+    last T stages: Phi_gamma with M = 0, the problem that labels datagen's off-path samples)."""
     from nhcodegen.controllers import PythonMPC
     from nhcodegen.ocp import OCP, OCPSpec
 
-    ocp = OCP(problem, OCPSpec("phi_gamma", 1, tail - 1, gamma))
-    ocp.lbw[ocp.x_index[1]] = problem.x_lb + gamma
-    ocp.ubw[ocp.x_index[1]] = problem.x_ub - gamma
-    return PythonMPC(ocp)
+    return PythonMPC(OCP(problem, OCPSpec("phi_gamma", 0, tail, gamma)))
 
 
 def _init(problem_spec: str, nh_build: str, engine_build: str, steps: int, every: int, label_plan: bool,
