@@ -161,7 +161,8 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
     split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
     if split is None:
         solver = ocp.nlpsol(expand=False)
-        fns = {f"{name}_{n}": _named(solver.get_function(n), f"{name}_{n}") for n in NLP_FUNCTIONS}
+        own = ocp.derivative_functions()
+        fns = {f"{name}_{n}": _named(own[n] if n in own else solver.get_function(n), f"{name}_{n}") for n in NLP_FUNCTIONS}
     else:
         fns = {f"{name}_{n}": _named(split[n], f"{name}_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
         relaxed = ocp.relaxed()

@@ -120,11 +120,27 @@ class OCPSpec:
         return variants.get(self.controller)
 
 
-def within_sparsity(expr: ca.MX, sparsity: ca.Sparsity) -> ca.MX:
+def within_sparsity(expr: ca.MX, sparsity: ca.Sparsity, what: str = "the Gauss-Newton Hessian") -> ca.MX:
     """expr in the given (larger) sparsity pattern; raises if expr has a nonzero outside it."""
     if not expr.sparsity().is_subset(sparsity):
-        raise RuntimeError("the Gauss-Newton Hessian has a nonzero outside the Lagrangian Hessian's pattern")
+        raise RuntimeError(f"{what} has a nonzero outside the pattern of CasADi's own derivative")
     return ca.project(expr, sparsity)
+
+
+def stage_derivatives(problem: Problem) -> tuple[ca.Function, ca.Function]:
+    """One stage's dynamics Jacobian d x_next / d(x, u) and Lagrangian Hessian
+    triu(d2 (lam' x_next) / d(x, u)2), as SX functions with common subexpressions eliminated.
+    CasADi's AD of the MX NLP calls the step's forward and forward-over-adjoint derivatives
+    instead, which are 1.3-4x as many operations (sin and cos of the same angle recomputed in
+    every direction); the NLP's stage derivatives are these blocks (OCP.stage_jacobian_hessian)."""
+    x, u, lam = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu), ca.SX.sym("lam", problem.nx)
+    extra = [ca.SX.sym("p", problem.n_p)] if problem.n_p else []
+    z, x_next = ca.vertcat(x, u), problem.step_function()(x, u, *extra)
+    names = ["x", "u", "p"][:2 + len(extra)]
+    jac = ca.Function("stage_jac", [x, u, *extra], [ca.jacobian(x_next, z)], names, ["jac"], {"cse": True})
+    hess = ca.Function("stage_hess", [x, u, lam, *extra], [ca.triu(ca.hessian(ca.dot(lam, x_next), z)[0])],
+                       [*names[:2], "lam", *names[2:]], ["triu_hess"], {"cse": True})
+    return jac, hess
 
 
 class OCP:
@@ -306,14 +322,16 @@ class OCP:
             return out
 
         grad_f = ca.gradient(f_stage, w) + at_xM(ca.mtimes(J.T, dcost).T, 1).T
-        g, jac_g = g_stage, ca.jacobian(g_stage, w)
+        jac_stage, hess_stage = self.stage_jacobian_hessian(sigma, lam_g[:n_stage])
+        g, jac_g = g_stage, jac_stage
         c = sigma * dcost
         if self._net_rows:
             g, jac_g = ca.vertcat(g_stage, y), ca.vertcat(jac_g, at_xM(J, n_y))
             c += lam_g[n_stage:]
         h_net = at_xM(ca.mtimes([J.T, sigma * d2cost, J]) + Hc, nx)
         h_net = ca.vertcat(ca.MX(int(i_xM[0]), n_w), h_net, ca.MX(n_w - int(i_xM[-1]) - 1, n_w))
-        hess = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_g[:n_stage], g_stage), w)[0] + h_net)
+        pattern = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_g[:n_stage], g_stage), w)[0] + h_net).sparsity()
+        hess = within_sparsity(hess_stage + ca.triu(h_net), pattern, "the NLP's Hessian")
         hess_gn = within_sparsity(ca.triu(ca.hessian(sigma * f_stage, w)[0] + h_net), hess.sparsity())
         xy = ["x", "p", "y"]
         return {
@@ -328,6 +346,38 @@ class OCP:
             "tail_adjoint": ca.Function("tail_adjoint", [y, sigma, lam_g, *cost_args], [c],
                                         ["y", "lam_f", "lam_g", "p"][:3 + len(cost_args)], ["c"]),
         }
+
+    def stage_jacobian_hessian(self, sigma: ca.MX, lam_stage: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """The stage rows' Jacobian d g_stage / dw and the triu Hessian of sigma f_stage +
+        lam_stage' g_stage, assembled from one stage's SX derivatives (stage_derivatives) in
+        the patterns of CasADi's own AD of the same expressions (the same values up to rounding)."""
+        nx, nu, M, w = self.nx, self.nu, self.M, self.w
+        n_w, n_z = self.n_w, self.nx + self.nu
+        f_stage, g_stage = self._stage_nlp
+        jac_f, hess_f = stage_derivatives(self.problem)
+        eye = ca.MX.eye(nx)
+        rows, blocks = [ca.horzcat(eye, ca.MX(nx, n_w - nx))], []
+        for k in range(M):
+            x, u = w[k * n_z: k * n_z + nx], w[k * n_z + nx: (k + 1) * n_z]
+            rows.append(ca.horzcat(ca.MX(nx, k * n_z), jac_f(x, u, *self.params), -eye,
+                                   ca.MX(nx, n_w - (k + 1) * n_z - nx)))
+            blocks.append(hess_f(x, u, lam_stage[(k + 1) * nx: (k + 2) * nx], *self.params))
+        jac = within_sparsity(ca.vertcat(*rows), ca.jacobian(g_stage, w).sparsity(), "the dynamics' Jacobian")
+        hess = ca.diagcat(*blocks, ca.MX(nx, nx)) + ca.triu(ca.hessian(sigma * f_stage, w)[0])
+        return jac, hess
+
+    def derivative_functions(self) -> dict[str, ca.Function]:
+        """nlp_jac_g and nlp_hess_l of an NLP without a network (split_functions has them with
+        one), from the stage blocks: the same inputs, outputs and sparsity as nlpsol's."""
+        if self._net_cost is not None:
+            raise RuntimeError("an NLP with a network has its derivatives in split_functions")
+        sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
+        jac, hess = self.stage_jacobian_hessian(sigma, lam_g)
+        pattern = ca.triu(ca.hessian(sigma * self.f + ca.dot(lam_g, self.g), self.w)[0]).sparsity()
+        return {"nlp_jac_g": ca.Function("nlp_jac_g", [self.w, self.p], [self.g, jac], ["x", "p"], ["g", "jac_g_x"]),
+                "nlp_hess_l": ca.Function("nlp_hess_l", [self.w, self.p, sigma, lam_g],
+                                          [within_sparsity(hess, pattern, "the NLP's Hessian")],
+                                          ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])}
 
     def gauss_newton_hessian(self) -> ca.Function:
         """nlp_hess_l at lam_g = 0 (with a network, the caller passes Hc = 0): the objective's

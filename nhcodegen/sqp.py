@@ -63,14 +63,16 @@ class QP:
 
 class StepFunctions:
     """The NLP's value, derivatives and Lagrangian Hessian at a point, through the functions the
-    C controller calls (split functions with a network, nlpsol's own without)."""
+    C controller calls (split functions with a network; without, nlpsol's value and gradient and
+    the OCP's own stage derivatives)."""
 
     def __init__(self, ocp: OCP):
         self.ocp = ocp
         self.split = ocp.split_functions()
         if self.split is None:
             solver = ocp.nlpsol(expand=False)
-            self.fns = {n: solver.get_function(n) for n in ("nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_f")}
+            self.fns = {n: solver.get_function(n) for n in ("nlp_grad_f", "nlp_f")}
+            self.fns.update(ocp.derivative_functions())
         else:
             self.fns = self.split
             net = ocp.network.casadi_function("tail_net", symbolic=ca.SX)

@@ -171,6 +171,55 @@ def test_mlp_kernel_matches_casadi(tmp_path, n_in, hidden, n_out):
         np.testing.assert_allclose(H.reshape(n_in, n_in).T, H_ref, rtol=1e-10, atol=1e-11)
 
 
+def _network_terms(ocp, w, sigma, lam):
+    """y, J = dy/dx_M and Hc = sum_i c_i d2y_i/dx_M2 at w, as the C runtime's MLP kernel gives them."""
+    x_m = ca.SX.sym("x", ocp.nx)
+    y = ocp.network.casadi_function("tail_net", symbolic=ca.SX)(x_m)
+    c = ca.SX.sym("c", y.shape[0])
+    terms = ca.Function("terms", [x_m, c], [y, ca.jacobian(y, x_m), ca.hessian(ca.dot(c, y), x_m)[0]])
+    x_val = w[ocp.x_index[ocp.M]]
+    y_val = terms(x_val, np.zeros(y.shape[0]))[0]
+    c_val = ocp.split_functions()["tail_adjoint"](y_val, sigma, lam)
+    return [np.asarray(v) for v in terms(x_val, c_val)]
+
+
+@pytest.mark.parametrize("model, controller, horizon, tail", [
+    ("pendulum", "baseline", 30, 0), ("pendulum", "nh", 8, 22),
+    ("examples/models/planar_quadrotor.py", "baseline", 20, 0),  # 2 inputs, u_ref = m g / 2
+    ("examples/models/pendulum_setpoint.py", "baseline", 30, 0),  # run-time parameters
+    ("examples/models/torque_pendulum.py", "phi_gamma", 15, 45),  # tightened tail stages
+])
+def test_stage_derivatives_equal_casadis_ad_of_the_whole_nlp(model, controller, horizon, tail):
+    """The Jacobian and Lagrangian Hessian the controller is generated from (one stage's SX
+    derivatives, assembled) against CasADi's own AD of the whole NLP: same pattern, same values."""
+    from nhcodegen.problem import load_problem
+
+    problem = load_problem(model if model == "pendulum" else str(REPO / model))
+    net = random_state_net(problem.nx, tail) if controller == "nh" else None
+    ocp = OCP(problem, OCPSpec(controller, horizon, tail, 0.1 if controller == "phi_gamma" else 0.0), net)
+    reference = ocp.nlpsol(expand=False)
+    seed = 7
+    print(f"seed {seed}")
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        w, p = rng.uniform(-1.5, 1.5, ocp.n_w), rng.uniform(-1, 1, ocp.p.shape[0])
+        sigma, lam = rng.uniform(0.5, 2), rng.normal(size=ocp.n_g)
+        if net is None:
+            own = ocp.derivative_functions()
+            args_jac, args_hess = (w, p), (w, p, sigma, lam)
+        else:
+            own = ocp.split_functions()
+            y, J, Hc = _network_terms(ocp, w, sigma, lam)
+            args_jac, args_hess = (w, p, y, J), (w, p, sigma, lam, y, J, Hc)
+        for name, args, out in (("nlp_jac_g", args_jac, 1), ("nlp_hess_l", args_hess, 0)):
+            mine, ref = own[name], reference.get_function(name)
+            assert mine.sparsity_out(out) == ref.sparsity_out(out), name
+            got = mine.call(list(args))[out]
+            want = ref.call([w, p] if name == "nlp_jac_g" else [w, p, sigma, lam])[out]
+            scale = max(1.0, float(ca.norm_inf(want)))
+            assert float(ca.norm_inf(got - want)) < 1e-11 * scale, name
+
+
 def test_hessian_passed_as_lower_triangle(nh_ocp):
     fns = codegen.generated_functions(nh_ocp)
     sp = fns["nhmpc_nlp_hess_l"].sparsity_out(0)
