@@ -25,6 +25,11 @@ instead of train's one step: each parameter steps at half of the run to each of 
 evenly spaced over its box (nominal left out), in C, over twice the problem's run; ranked
 by feasible loops, then loops that end at the regulated point, then the summed J.
 
+With ``--rank-starts K`` the seeds are ranked by a robustness run of ``--controller`` (nh or
+nh-soft; its closed loops also visit the states to label) from K random starts instead: the
+most starts stabilised, then the most feasible, then the lowest median J. The seeds spread
+widely on that count (docs/robustness.md), which train's nominal closed loop does not see.
+
 Every data set and network it writes records the exact command in its metadata.
 """
 
@@ -168,6 +173,17 @@ def sweep(problem, build_dir: Path, targets: list[np.ndarray], steps: int) -> di
             "cost": float(sum(r["cost"] for r in rows if r["feasible"]))}
 
 
+def rank_by_robustness(problem, problem_spec: str, controller: str, model: str, starts: int, seed: int,
+                       build_dir: Path, workers: int | None) -> dict:
+    """The controller with this network from ``starts`` random starts (C backend, nhcodegen robustness)."""
+    from nhcodegen import robustness
+
+    specs = robustness.build_specs(problem, problem_spec, [controller], ["c"], build_dir, model=model)
+    row = robustness.run(problem, specs, problem_spec=problem_spec, starts=starts, seed=seed, workers=workers)["table"]
+    (summary,) = row.values()
+    return {k: summary[k] for k in ("stabilised_rate", "feasible_rate", "median_cost")}
+
+
 def main(argv: list[str]) -> int:
     from nhcodegen.build import build
     from nhcodegen.codegen import BuildSettings
@@ -191,6 +207,13 @@ def main(argv: list[str]) -> int:
                     help="with --loops steps: the parameters before the step drawn in the box too (default: nominal)")
     ap.add_argument("--label-plan", action="store_true", help="label the planned x_M too (its optimal tail)")
     ap.add_argument("--sweep", type=int, default=0, help="rank the seeds by a sweep of K steps per parameter (C)")
+    ap.add_argument("--controller", choices=("nh", "nh-soft"), default="nh",
+                    help="the variant whose closed loops visit the states to label (and that --rank-starts ranks by)")
+    ap.add_argument("--rank-starts", type=int, default=0,
+                    help="rank the seeds by a robustness run of the controller from K random starts (C; the most "
+                         "starts stabilised, then the most feasible, then the lowest median J) instead of train's "
+                         "nominal closed loop")
+    ap.add_argument("--rank-seed", type=int, default=0, help="seed of --rank-starts' starts")
     ap.add_argument("--val-fraction", type=float, default=0.1)
     ap.add_argument("--epochs", type=int, default=1500)
     ap.add_argument("--seeds", type=int, default=2)
@@ -199,6 +222,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args(argv)
+    if args.sweep and args.rank_starts:
+        ap.error("--sweep and --rank-starts both rank the seeds: give one")
     command = "python scripts/dagger.py " + " ".join(shlex.quote(a) for a in argv)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +239,7 @@ def main(argv: list[str]) -> int:
     history = []
     for rnd in range(args.rounds):
         nh_dir = out / f"round{rnd}_nh"
-        build(BuildSettings("nh", M, T, problem_spec, model), nh_dir)
+        build(BuildSettings(args.controller, M, T, problem_spec, model), nh_dir)
         seed = args.seed + rnd
         if loops == "steps" and problem.n_p:
             rng = np.random.default_rng(seed)
@@ -260,7 +285,7 @@ def main(argv: list[str]) -> int:
         data_path = out / f"data_round{rnd}.npz"
         savez_deterministic(data_path, {**arrays, "metadata": np.array(json.dumps(dmeta, sort_keys=True))})
         spec = TrainSpec("state", args.epochs, tuple(int(h) for h in args.hidden.split(",")))
-        keep = args.seeds if args.sweep and problem.n_p else 1
+        keep = args.seeds if (args.sweep and problem.n_p) or args.rank_starts else 1
         rep = train(data_path, spec, seeds=args.seeds, keep=keep, out_dir=out / f"models_round{rnd}", workers=args.workers,
                     progress=False, first_seed=args.first_seed,
                     command=command + f"  # round {rnd}: trains on {data_path.name}")
@@ -276,11 +301,25 @@ def main(argv: list[str]) -> int:
             net = load_network(best)  # the sweep that ranked it travels with it
             net.metadata["sweep"] = {"command": command, "steps": 2 * problem.steps, **sweeps[best]}
             net.save(best)
+        ranks = {}
+        if args.rank_starts:
+            for path in rep["kept"]:
+                ranks[path] = rank_by_robustness(problem, problem_spec, args.controller, path, args.rank_starts,
+                                                 args.rank_seed, out / f"models_round{rnd}" / (Path(path).stem + "_rank"),
+                                                 args.workers)
+                print(json.dumps({"model": path, **ranks[path]}), flush=True)
+            best = min(rep["kept"], key=lambda q: (-ranks[q]["stabilised_rate"], -ranks[q]["feasible_rate"],
+                                                   ranks[q]["median_cost"]))
+            net = load_network(best)  # the ranking travels with it
+            net.metadata["robustness_rank"] = {"command": command, "controller": args.controller,
+                                               "starts": args.rank_starts, "seed": args.rank_seed, **ranks[best]}
+            net.save(best)
         history.append({"round": rnd, "closed_loop_model": model or "shipped", "stabilised_on_training_starts": stab,
                         "labels_added": int(len(X)), "plan_labels_added": planned, "new_model": best,
                         "assumption1_max_inf_error": [s["assumption1_max_inf_error"] for s in rep["seeds"]],
                         "r2_val": [s["r2_val"] for s in rep["seeds"]],
-                        "sweeps": {q: {k: v for k, v in s.items() if k != "loops"} for q, s in sweeps.items()}})
+                        "sweeps": {q: {k: v for k, v in s.items() if k != "loops"} for q, s in sweeps.items()},
+                        "robustness_ranks": ranks})
         print(json.dumps(history[-1]), flush=True)
         model = best
     (out / "dagger.json").write_text(json.dumps({"command": command, "rounds": history}, indent=2) + "\n")
