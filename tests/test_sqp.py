@@ -179,8 +179,9 @@ def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
     assert r["passed"], r["failed_checks"]
     assert r["converged_solves_compared"] == 30 and r["cost_rel_diff"] <= 1e-6
     # well below sqp_max_iter (50): the cold first solve takes 16, most warm ones 2-8, the swing's
-    # hardest (step 16) 32 with the shipped network (24 with the paper's recipe network)
-    assert r["max_iterations"] <= 40
+    # hardest (step 16) 15 with the shipped network: 32 before the exact Hessian was taken where
+    # Gauss-Newton's full steps cycle between two points (GN_STALL)
+    assert r["max_iterations"] <= 20
 
 
 def test_sqp_on_the_torque_pendulum_takes_the_ipopt_controllers_local_solutions(tmp_path):
@@ -200,6 +201,22 @@ def test_sqp_on_the_torque_pendulum_takes_the_ipopt_controllers_local_solutions(
         assert c.set_option("rti_max_iter", 0) == 0
         without = run_closed_loop(c.problem(), c)
     assert without.feasible and without.cost > 1.01 * r["cost_ipopt"]
+
+
+def test_sqp_baseline_on_the_torque_pendulum_matches_ipopt(tmp_path):
+    """Torque pendulum baseline N = 60: at step 16 Gauss-Newton's steps grow for 20 iterations on
+    the way to another branch (0.04 -> 4.6), where the exact Hessian's QP is not convex or its step
+    is cut to nothing by the merit; the stall rule must leave such steps to Gauss-Newton (taking
+    the exact Hessian there failed the solve at sqp_max_iter). Every solve against IPOPT's."""
+    from nhcodegen.sqp import verify_sqp
+
+    out = tmp_path / "torque_baseline_sqp"
+    run_cli("build", "--solver", "sqp", "--controller", "baseline", "--horizon", "60", "--tail", "0",
+            "--problem", "examples/models/torque_pendulum.py", "-o", out, check=True,
+            cwd=str(Path(__file__).resolve().parents[1]))
+    r = verify_sqp(out)
+    assert r["passed"], r["failed_checks"]
+    assert r["cost_rel_diff"] <= 1e-6 and r["converged_solves_compared"] == 120
 
 
 def test_generated_sources_are_deterministic(tmp_path):
