@@ -367,6 +367,12 @@ def render(context: dict[str, Any], out_dir: Path) -> list[str]:
 
 
 # ---- stage: hash and manifest -----------------------------------------------------------
+def generator_digest(package: Path = Path(__file__).parent) -> str:
+    """The generator's own code: a change to how the NLP or its derivatives are written must
+    rebuild, whether or not the version number moved."""
+    return _tree_digest(list(package.glob("*.py")))
+
+
 def _tree_digest(paths: list[Path]) -> str:
     h = hashlib.sha256()
     for path in sorted(paths):
@@ -406,6 +412,7 @@ def input_hash(ocp: OCP, settings: BuildSettings, network: MLP | None) -> str:
         "runtime_options": [o.as_dict() for o in options.for_controller(ocp.has_tail_rows, solver)],
         "c_flags": C_FLAGS, "cxx_flags": CXX_FLAGS, "functions_c_flags": FUNCTIONS_C_FLAGS,
         "functions_prelude": FUNCTIONS_PRELUDE,
+        "generator_sources": generator_digest(),
         "templates": _tree_digest([templates_dir() / t for t in template_map]),
         "runtime": _tree_digest([runtime_dir() / f for f in runtime_files]),
     }

@@ -265,6 +265,21 @@ def test_unchanged_input_skips_and_force_rebuilds_identically(nh_build, tmp_path
         assert (own / name).read_bytes() == data, name
 
 
+def test_a_change_of_the_generators_code_rebuilds(nh_ocp, tmp_path, monkeypatch):
+    """The input hash covers nhcodegen's own Python, not only its version: the same inputs after a
+    change to how the NLP is written are not a build to skip."""
+    package = tmp_path / "nhcodegen"
+    shutil.copytree(Path(codegen.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+    before = codegen.generator_digest(package)
+    with open(package / "ocp.py", "a") as f:
+        f.write("# a change\n")
+    assert codegen.generator_digest(package) != before
+    settings = codegen.BuildSettings("nh", 8, 22, "pendulum", None)
+    first = codegen.input_hash(nh_ocp, settings, nh_ocp.network)
+    monkeypatch.setattr(codegen, "generator_digest", lambda: "0" * 64)
+    assert codegen.input_hash(nh_ocp, settings, nh_ocp.network) != first
+
+
 def test_failed_build_leaves_nothing(tmp_path, monkeypatch):
     def broken(*a, **k):
         raise NhError("C build failed (simulated)")
