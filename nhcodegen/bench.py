@@ -261,6 +261,11 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     return result
 
 
+def _ms(value: float | None) -> str:
+    """A figure of the table; a loop that stopped at its first solve has no largest solve after it."""
+    return f"{'-':>9}" if value is None else f"{value:>9.3f}"
+
+
 def format_table(r: dict[str, Any]) -> str:
     m = r["machine"]
     h = r["horizons"]
@@ -270,12 +275,12 @@ def format_table(r: dict[str, Any]) -> str:
              f"{'iters':>7}{'J':>11}  feasible"]
     for name, c in r["closed_loops"].items():
         s = c["solve_ms"]
-        lines.append(f"{name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}{s['max_after_first']:>9.3f}"
-                     f"{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
+        lines.append(f"{name:<24}" + "".join(_ms(s[k]) for k in ("median", "p95", "p99", "max", "max_after_first"))
+                     + f"{c['iterations']:>7}{c['cost']:>11.4f}  {c['feasible']}")
     for name, f in r.get("ipopt_floor", {}).items():
         s = f["floor_ms"]
-        lines.append(f"{'IPOPT floor of ' + name:<24}{s['median']:>9.3f}{s['p95']:>9.3f}{s['p99']:>9.3f}{s['max']:>9.3f}"
-                     f"{s['max_after_first']:>9.3f}   functions {100 * f['function_share']:.0f} % of the time; per iteration "
+        lines.append(f"{'IPOPT floor of ' + name:<24}" + "".join(_ms(s[k]) for k in ("median", "p95", "p99", "max", "max_after_first"))
+                     + f"   functions {100 * f['function_share']:.0f} % of the time; per iteration "
                      f"IPOPT {f['floor_per_iteration_ms']:.3f} + functions {f['functions_per_iteration_ms']:.3f} ms")
     for name, f in r.get("ipopt_floor", {}).items():
         if f.get("by_iterations"):

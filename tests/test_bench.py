@@ -42,6 +42,13 @@ def test_bench_json_is_well_formed(tmp_path):
     assert set(r["datagen"]) == {"c", "python"} and r["training"]["epochs"] == 2
     assert all(d["samples"] == 40 and d["projected"] and d["seconds"] > 0 for d in r["datagen"].values())
     assert r["build_from_scratch_s"] > 0 and r["machine"]["cores"] >= 1
+    # the table of a result read back, with a loop that stopped at its first solve (no largest
+    # solve after it): printed with a dash, not a crash
+    from nhcodegen.bench import format_table
+
+    loops["c_nh_rti"]["solve_ms"]["max_after_first"] = None
+    row = next(line for line in format_table(r).splitlines() if line.startswith("c_nh_rti "))
+    assert row.split()[5] == "-"
     text = run_cli("bench", "--steps", 0).stderr
     assert "--steps 0" in text
 
