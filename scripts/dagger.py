@@ -173,13 +173,20 @@ def sweep(problem, build_dir: Path, targets: list[np.ndarray], steps: int) -> di
             "cost": float(sum(r["cost"] for r in rows if r["feasible"]))}
 
 
-def rank_by_robustness(problem, problem_spec: str, controller: str, model: str, starts: int, seed: int,
-                       build_dir: Path, workers: int | None) -> dict:
-    """The controller with this network from ``starts`` random starts (C backend, nhcodegen robustness)."""
+def rank_by_robustness(problem, problem_spec: str, controller: str, horizon: int, tail: int, model: str,
+                       starts: int, seed: int, build_dir: Path, workers: int | None) -> dict:
+    """The controller (the data set's horizons) with this network from ``starts`` random starts
+    (C backend, as nhcodegen robustness runs them)."""
     from nhcodegen import robustness
+    from nhcodegen.bind import compile_module
+    from nhcodegen.build import build
+    from nhcodegen.codegen import BuildSettings
 
-    specs = robustness.build_specs(problem, problem_spec, [controller], ["c"], build_dir, model=model)
-    row = robustness.run(problem, specs, problem_spec=problem_spec, starts=starts, seed=seed, workers=workers)["table"]
+    build(BuildSettings(controller, horizon, tail, problem_spec, model), build_dir)
+    compile_module(build_dir)  # once here, not in every worker
+    spec = robustness.ControllerSpec(controller, horizon, tail, "c", str(build_dir.absolute()), model)
+    row = robustness.run(problem, {spec.label: spec}, problem_spec=problem_spec, starts=starts, seed=seed,
+                         workers=workers)["table"]
     (summary,) = row.values()
     return {k: summary[k] for k in ("stabilised_rate", "feasible_rate", "median_cost")}
 
@@ -208,7 +215,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--label-plan", action="store_true", help="label the planned x_M too (its optimal tail)")
     ap.add_argument("--sweep", type=int, default=0, help="rank the seeds by a sweep of K steps per parameter (C)")
     ap.add_argument("--controller", choices=("nh", "nh-soft"), default="nh",
-                    help="the variant whose closed loops visit the states to label (and that --rank-starts ranks by)")
+                    help="the variant whose closed loops visit the states to label, and that ranks the seeds (--sweep, --rank-starts)")
     ap.add_argument("--rank-starts", type=int, default=0,
                     help="rank the seeds by a robustness run of the controller from K random starts (C; the most "
                          "starts stabilised, then the most feasible, then the lowest median J) instead of train's "
@@ -294,7 +301,7 @@ def main(argv: list[str]) -> int:
             targets = sweep_targets(problem, args.sweep)
             for path in rep["kept"]:
                 d = out / f"models_round{rnd}" / (Path(path).stem + "_nh")
-                build(BuildSettings("nh", M, T, problem_spec, path), d)
+                build(BuildSettings(args.controller, M, T, problem_spec, path), d)
                 sweeps[path] = sweep(problem, d, targets, 2 * problem.steps)
                 print(json.dumps({"model": path, **{k: v for k, v in sweeps[path].items() if k != "loops"}}), flush=True)
             best = min(rep["kept"], key=lambda q: (-sweeps[q]["feasible"], -sweeps[q]["reached"], sweeps[q]["cost"]))
@@ -304,7 +311,7 @@ def main(argv: list[str]) -> int:
         ranks = {}
         if args.rank_starts:
             for path in rep["kept"]:
-                ranks[path] = rank_by_robustness(problem, problem_spec, args.controller, path, args.rank_starts,
+                ranks[path] = rank_by_robustness(problem, problem_spec, args.controller, M, T, path, args.rank_starts,
                                                  args.rank_seed, out / f"models_round{rnd}" / (Path(path).stem + "_rank"),
                                                  args.workers)
                 print(json.dumps({"model": path, **ranks[path]}), flush=True)

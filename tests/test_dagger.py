@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 from conftest import REPO
 
@@ -13,14 +14,21 @@ def _dagger(*argv):
                           timeout=900)
 
 
-def test_one_round_ranked_by_robustness(small_dataset, tmp_path):
+def test_one_round_ranked_by_robustness(tmp_path):
     """Both seeds are kept and ranked by nh-soft's robustness run (seeded starts); the best by the
     rule (most stabilised, then most feasible, then lowest median J) is the round's network, and
-    its metadata carries the ranking and the command."""
+    its metadata carries the ranking and the command. Horizons (6, 20), not the pendulum's
+    default (8, 22): the loops and the ranking both take the data set's."""
+    from nhcodegen.dataset import DataSpec, generate
     from nhcodegen.network import load_network
+    from nhcodegen.train import TrainSpec, train
 
+    base = tmp_path / "base.npz"
+    generate(DataSpec("pendulum", 6, 20, 0.25, 200, 60, 3), base, workers=2, progress=False, engine="c")
+    first = train(base, TrainSpec("state", 3, (16, 16)), seeds=1, keep=1, out_dir=tmp_path / "first", workers=1,
+                  progress=False)["best"]  # no shipped network at (6, 20): the first round's loops need one
     out = tmp_path / "dagger"
-    argv = ["--base", str(small_dataset), "--rounds", "1", "--starts", "2", "--seed", "5", "--every", "50",
+    argv = ["--base", str(base), "--model", first, "--rounds", "1", "--starts", "2", "--seed", "5", "--every", "50",
             "--controller", "nh-soft", "--rank-starts", "3", "--rank-seed", "0", "--epochs", "3", "--seeds", "2",
             "--workers", "2", "-o", str(out)]
     print("seeds: starts 5, ranking 0")
@@ -35,6 +43,8 @@ def test_one_round_ranked_by_robustness(small_dataset, tmp_path):
     assert meta["controller"] == "nh-soft" and meta["starts"] == 3 and meta["median_cost"] == ranks[best]["median_cost"]
     assert "--rank-starts 3" in meta["command"]
     assert round0["labels_added"] > 0
+    manifest = json.loads((out / "models_round0" / (Path(best).stem + "_rank") / "manifest.json").read_text())
+    assert (manifest["ocp"]["horizon"], manifest["ocp"]["tail"]) == (6, 20)
 
 
 def test_sweep_and_rank_starts_are_refused_together(small_dataset, tmp_path):
