@@ -65,20 +65,16 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
     # (37 iterations against C's 7) reaches another local solution and fails the next solve at the
     # iteration limit while C solves on. Where the penalty acts (its curvature 1e3 / 1e-2 within its
     # rounding) the two IPOPT runs also take different iteration counts (5 of these 10 steps, with
-    # either linear solver) to the same solutions, so verify's iteration check is not asked here
-    from pathlib import Path
-
+    # either linear solver) to the same solutions: every check of verify but that one must pass
     from nhcodegen.bind import CController
-    from nhcodegen.verify import TOLERANCES, lockstep, python_twin
+    from nhcodegen.problem import load_problem
+    from nhcodegen.verify import verify
 
     steps = 10
-    with CController(out) as c:
-        problem, py = python_twin(Path(out), c.manifest)
-        run = lockstep(problem, py, c, steps)
-    assert run.solved_both.all() and run.same_status.all() and len(run.u0_diff) == steps
-    assert run.u0_diff.max() <= TOLERANCES["max_u0_diff"]
-    assert run.objective_rel_diff.max() <= TOLERANCES["max_objective_rel_diff"]
-    assert run.trajectory_diff.max() <= TOLERANCES["max_trajectory_diff"]
+    r = verify(out, steps=steps)
+    assert r["steps"] == steps and r["solved_both_steps"] == steps
+    assert set(r["failed_checks"]) <= {"iterations_equal_fraction"}, r["failed_checks"]
+    problem = load_problem(str(model))
     with CController(out) as c:
         penalised = 0
         x = problem.x_init
