@@ -330,8 +330,7 @@ class OCP:
             c += lam_g[n_stage:]
         h_net = at_xM(ca.mtimes([J.T, sigma * d2cost, J]) + Hc, nx)
         h_net = ca.vertcat(ca.MX(int(i_xM[0]), n_w), h_net, ca.MX(n_w - int(i_xM[-1]) - 1, n_w))
-        pattern = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_g[:n_stage], g_stage), w)[0] + h_net).sparsity()
-        hess = within_sparsity(hess_stage + ca.triu(h_net), pattern, "the NLP's Hessian")
+        hess = hess_stage + ca.triu(h_net)
         hess_gn = within_sparsity(ca.triu(ca.hessian(sigma * f_stage, w)[0] + h_net), hess.sparsity())
         xy = ["x", "p", "y"]
         return {
@@ -349,8 +348,8 @@ class OCP:
 
     def stage_jacobian_hessian(self, sigma: ca.MX, lam_stage: ca.MX) -> tuple[ca.MX, ca.MX]:
         """The stage rows' Jacobian d g_stage / dw and the triu Hessian of sigma f_stage +
-        lam_stage' g_stage, assembled from one stage's SX derivatives (stage_derivatives) in
-        the patterns of CasADi's own AD of the same expressions (the same values up to rounding)."""
+        lam_stage' g_stage, assembled from one stage's SX derivatives (stage_derivatives) and put
+        in the patterns of CasADi's own AD of the same expressions (the same values up to rounding)."""
         nx, nu, M, w = self.nx, self.nu, self.M, self.w
         n_w, n_z = self.n_w, self.nx + self.nu
         f_stage, g_stage = self._stage_nlp
@@ -363,8 +362,9 @@ class OCP:
                                    ca.MX(nx, n_w - (k + 1) * n_z - nx)))
             blocks.append(hess_f(x, u, lam_stage[(k + 1) * nx: (k + 2) * nx], *self.params))
         jac = within_sparsity(ca.vertcat(*rows), ca.jacobian(g_stage, w).sparsity(), "the dynamics' Jacobian")
+        pattern = ca.triu(ca.hessian(sigma * f_stage + ca.dot(lam_stage, g_stage), w)[0]).sparsity()
         hess = ca.diagcat(*blocks, ca.MX(nx, nx)) + ca.triu(ca.hessian(sigma * f_stage, w)[0])
-        return jac, hess
+        return jac, within_sparsity(hess, pattern, "the NLP's Hessian")
 
     def derivative_functions(self) -> dict[str, ca.Function]:
         """nlp_jac_g and nlp_hess_l of an NLP without a network (split_functions has them with
@@ -373,10 +373,8 @@ class OCP:
             raise RuntimeError("an NLP with a network has its derivatives in split_functions")
         sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
         jac, hess = self.stage_jacobian_hessian(sigma, lam_g)
-        pattern = ca.triu(ca.hessian(sigma * self.f + ca.dot(lam_g, self.g), self.w)[0]).sparsity()
         return {"nlp_jac_g": ca.Function("nlp_jac_g", [self.w, self.p], [self.g, jac], ["x", "p"], ["g", "jac_g_x"]),
-                "nlp_hess_l": ca.Function("nlp_hess_l", [self.w, self.p, sigma, lam_g],
-                                          [within_sparsity(hess, pattern, "the NLP's Hessian")],
+                "nlp_hess_l": ca.Function("nlp_hess_l", [self.w, self.p, sigma, lam_g], [hess],
                                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])}
 
     def gauss_newton_hessian(self) -> ca.Function:
