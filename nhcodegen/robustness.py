@@ -248,8 +248,10 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def build_specs(problem, problem_spec: str, names: list[str], backends: list[str], out_dir: Path,
-                model: str | None = None, max_wall_time: float | None = None) -> dict[str, ControllerSpec]:
-    """A spec per (controller, backend), with the problem's horizons; C controllers are built here."""
+                model: str | None = None, max_wall_time: float | None = None,
+                horizons: tuple[int, int] | None = None) -> dict[str, ControllerSpec]:
+    """A spec per (controller, backend), with the problem's horizons (``horizons``: the network
+    controllers' (M, tail) instead, those of their network); C controllers are built here."""
     from .bind import compile_module
     from .build import build
     from .codegen import BuildSettings
@@ -258,6 +260,8 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
     specs = {}
     for name in names:
         h, t = variants.default_horizons(name, problem)
+        if horizons is not None and NETWORK_KIND.get(name):
+            h, t = horizons
         net = model if NETWORK_KIND.get(name) == "state" else None
         for backend in backends:
             build_dir = None

@@ -176,17 +176,12 @@ def sweep(problem, build_dir: Path, targets: list[np.ndarray], steps: int) -> di
 def rank_by_robustness(problem, problem_spec: str, controller: str, horizon: int, tail: int, model: str,
                        starts: int, seed: int, build_dir: Path, workers: int | None) -> dict:
     """The controller (the data set's horizons) with this network from ``starts`` random starts
-    (C backend, as nhcodegen robustness runs them)."""
+    (C backend, nhcodegen robustness)."""
     from nhcodegen import robustness
-    from nhcodegen.bind import compile_module
-    from nhcodegen.build import build
-    from nhcodegen.codegen import BuildSettings
 
-    build(BuildSettings(controller, horizon, tail, problem_spec, model), build_dir)
-    compile_module(build_dir)  # once here, not in every worker
-    spec = robustness.ControllerSpec(controller, horizon, tail, "c", str(build_dir.absolute()), model)
-    row = robustness.run(problem, {spec.label: spec}, problem_spec=problem_spec, starts=starts, seed=seed,
-                         workers=workers)["table"]
+    specs = robustness.build_specs(problem, problem_spec, [controller], ["c"], build_dir, model=model,
+                                   horizons=(horizon, tail))
+    row = robustness.run(problem, specs, problem_spec=problem_spec, starts=starts, seed=seed, workers=workers)["table"]
     (summary,) = row.values()
     return {k: summary[k] for k in ("stabilised_rate", "feasible_rate", "median_cost")}
 

@@ -43,7 +43,8 @@ def test_one_round_ranked_by_robustness(tmp_path):
     assert meta["controller"] == "nh-soft" and meta["starts"] == 3 and meta["median_cost"] == ranks[best]["median_cost"]
     assert "--rank-starts 3" in meta["command"]
     assert round0["labels_added"] > 0
-    manifest = json.loads((out / "models_round0" / (Path(best).stem + "_rank") / "manifest.json").read_text())
+    (manifest_file,) = (out / "models_round0" / (Path(best).stem + "_rank")).glob("*/manifest.json")
+    manifest = json.loads(manifest_file.read_text())
     assert (manifest["ocp"]["horizon"], manifest["ocp"]["tail"]) == (6, 20)
 
 
