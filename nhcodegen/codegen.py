@@ -160,9 +160,8 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
     controllers add the Gauss-Newton Hessian (OCP.gauss_newton_hessian)."""
     split = ocp.split_functions()  # with a network: its y, J and curvature come from the MLP kernel
     if split is None:
-        solver = ocp.nlpsol(expand=False)
-        own = ocp.derivative_functions()
-        fns = {f"{name}_{n}": _named(own[n] if n in own else solver.get_function(n), f"{name}_{n}") for n in NLP_FUNCTIONS}
+        nlp = ocp.nlp_functions()
+        fns = {f"{name}_{n}": _named(nlp[n], f"{name}_{n}") for n in NLP_FUNCTIONS}
     else:
         fns = {f"{name}_{n}": _named(split[n], f"{name}_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
         relaxed = ocp.relaxed()

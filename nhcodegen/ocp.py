@@ -366,14 +366,17 @@ class OCP:
         hess = ca.diagcat(*blocks, ca.MX(nx, nx)) + ca.triu(ca.hessian(sigma * f_stage, w)[0])
         return jac, within_sparsity(hess, pattern, "the NLP's Hessian")
 
-    def derivative_functions(self) -> dict[str, ca.Function]:
-        """nlp_jac_g and nlp_hess_l of an NLP without a network (split_functions has them with
-        one), from the stage blocks: the same inputs, outputs and sparsity as nlpsol's."""
+    def nlp_functions(self) -> dict[str, ca.Function]:
+        """The five NLP functions of an NLP without a network (split_functions has them with one):
+        nlpsol's objective, gradient and constraints, and nlp_jac_g and nlp_hess_l from the stage
+        blocks, with the same inputs, outputs and sparsity as nlpsol's."""
         if self._net_cost is not None:
-            raise RuntimeError("an NLP with a network has its derivatives in split_functions")
+            raise RuntimeError("an NLP with a network has its functions in split_functions")
+        solver = self.nlpsol(expand=False)
         sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
         jac, hess = self.stage_jacobian_hessian(sigma, lam_g)
-        return {"nlp_jac_g": ca.Function("nlp_jac_g", [self.w, self.p], [self.g, jac], ["x", "p"], ["g", "jac_g_x"]),
+        return {**{n: solver.get_function(n) for n in ("nlp_f", "nlp_g", "nlp_grad_f")},
+                "nlp_jac_g": ca.Function("nlp_jac_g", [self.w, self.p], [self.g, jac], ["x", "p"], ["g", "jac_g_x"]),
                 "nlp_hess_l": ca.Function("nlp_hess_l", [self.w, self.p, sigma, lam_g], [hess],
                                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])}
 

@@ -30,20 +30,23 @@ import numpy as np
 
 from .controllers import SolveInfo, safe_input
 from .ocp import OCP, project_x0, x0_outside_box
+from . import options
 from .options import WARM_MU_INIT, WARM_PUSH
 
 SOLVERS = ("ipopt", "rti", "sqp")  # nhcodegen build --solver
 HESSIANS = ("exact", "gauss-newton")
+# the C controllers' defaults, from the one table of options (nhcodegen/options.py)
+_RTI, _SQP = options.defaults(True, options.SOLVER_RTI), options.defaults(True, options.SOLVER_SQP)
 # SQP to convergence: stop when the step's infinity norm is below this (scaled by max(1, |w|))
-SQP_STEP_TOL = 1e-9
-SQP_MAX_ITER = 50
-# RTI: full steps per warm solve at most, and the model error above which another is taken (the
-# runtime options rti_max_iter and rti_model_tol, nhcodegen/options.py; :func:`model_error`)
-RTI_MAX_ITER = 5
-RTI_MODEL_TOL = 1e-4
-# SQP: the same phase first in every warm solve (the options' SQP defaults), then to convergence
-SQP_PHASE_MAX_ITER = 8
-SQP_PHASE_MODEL_TOL = 1e-5
+SQP_STEP_TOL = _SQP["sqp_tol"]
+SQP_MAX_ITER = int(_SQP["sqp_max_iter"])
+# RTI: full steps per warm solve at most, and the model error above which another is taken
+# (:func:`model_error`)
+RTI_MAX_ITER = int(_RTI["rti_max_iter"])
+RTI_MODEL_TOL = _RTI["rti_model_tol"]
+# SQP: the same phase first in every warm solve, then to convergence
+SQP_PHASE_MAX_ITER = int(_SQP["rti_max_iter"])
+SQP_PHASE_MODEL_TOL = _SQP["rti_model_tol"]
 LINE_SEARCH_MAX = 30
 ARMIJO = 1e-4
 MERIT_EPS = 1e-12
@@ -63,16 +66,13 @@ class QP:
 
 class StepFunctions:
     """The NLP's value, derivatives and Lagrangian Hessian at a point, through the functions the
-    C controller calls (split functions with a network; without, nlpsol's value and gradient and
-    the OCP's own stage derivatives)."""
+    C controller calls (OCP.split_functions with a network, OCP.nlp_functions without)."""
 
     def __init__(self, ocp: OCP):
         self.ocp = ocp
         self.split = ocp.split_functions()
         if self.split is None:
-            solver = ocp.nlpsol(expand=False)
-            self.fns = {n: solver.get_function(n) for n in ("nlp_grad_f", "nlp_f")}
-            self.fns.update(ocp.derivative_functions())
+            self.fns = ocp.nlp_functions()
         else:
             self.fns = self.split
             net = ocp.network.casadi_function("tail_net", symbolic=ca.SX)

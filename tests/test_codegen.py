@@ -205,7 +205,7 @@ def test_stage_derivatives_equal_casadis_ad_of_the_whole_nlp(model, controller, 
         w, p = rng.uniform(-1.5, 1.5, ocp.n_w), rng.uniform(-1, 1, ocp.p.shape[0])
         sigma, lam = rng.uniform(0.5, 2), rng.normal(size=ocp.n_g)
         if net is None:
-            own = ocp.derivative_functions()
+            own = ocp.nlp_functions()
             args_jac, args_hess = (w, p), (w, p, sigma, lam)
         else:
             own = ocp.split_functions()
