@@ -209,6 +209,16 @@ bool announce_kkt_classes(const nhmpc_nlp &nlp) {
     return nlp.kkt_order != nullptr && nlp.kkt_dim == n_x + 2 * (nlp.m - n_c) + n_c;
 }
 
+// The next solve analyses the NLP's structure again, as the first one did: after a new linear
+// solver, and after a reset (ReOptimizeTNLP keeps what IPOPT derived at the first solve, the NLP
+// scaling among it).
+void forget_structure(nhmpc_ipopt *s) {
+    if (s->solved_once) {
+        s->app->Options()->SetStringValue("warm_start_same_structure", "no");
+        s->solved_once = false;
+    }
+}
+
 bool select_kkt_solver(nhmpc_ipopt *s, bool own) {
     Ipopt::SmartPtr<Ipopt::OptionsList> o = s->app->Options();
 #ifdef NHMPC_HAVE_KKT_SOLVER
@@ -222,10 +232,7 @@ bool select_kkt_solver(nhmpc_ipopt *s, bool own) {
 #endif
     if (!own && !(o->SetStringValue("linear_solver", "mumps") && o->SetStringValue("linear_system_scaling", "none")))
         return false;
-    if (s->solved_once) {  // a new solver needs a new analysis of the structure
-        o->SetStringValue("warm_start_same_structure", "no");
-        s->solved_once = false;
-    }
+    forget_structure(s);
     s->own_kkt_solver = own;
     return true;
 }
@@ -418,9 +425,7 @@ int nhmpc_ipopt_set_lazy(nhmpc_ipopt *s, int on) {
 int nhmpc_ipopt_forget(nhmpc_ipopt *s) {
     if (s == nullptr) return 0;
     s->rows_needed = false;
-    // ReOptimizeTNLP keeps what IPOPT derived at the first solve (the NLP scaling among it),
-    // so the next solve sets IPOPT up again, as the first one did
-    if (s->solved_once) s->solved_once = !s->app->Options()->SetStringValue("warm_start_same_structure", "no");
+    forget_structure(s);
     if (s->relaxed != nullptr) nhmpc_ipopt_forget(s->relaxed);
     return 1;
 }
