@@ -91,19 +91,26 @@ def _ratio(slow: np.ndarray, fast: np.ndarray) -> float:
     return float(np.median(slow[:k] / fast[:k])) if k else float("nan")
 
 
-def horizon_scaling(problem_ref: str, models: dict[int, str], out_dir: Path, steps: int) -> list[dict[str, Any]]:
-    """C baseline N against C NH (M, N - M), each N with its own network (M and N - M are the
-    network's, as its metadata records them), one interleaved pair per N."""
+def scaling_horizons(problem, models: dict[int, str]) -> dict[int, int]:
+    """M of each --scaling network (its metadata's), every one checked against its N before
+    anything is built or run."""
     from .network import load_network
 
-    problem = load_problem(problem_ref)
     horizons = {}
-    for N, model in sorted(models.items()):  # every network checked before the first build
+    for N, model in sorted(models.items()):
         meta = load_network(model, kind="state", n_in=problem.nx + problem.n_p).metadata
         M, tail = meta.get("horizon"), meta.get("tail")
         if not isinstance(M, int) or not isinstance(tail, int) or M + tail != N:
             raise NhError(f"--scaling {N}={model}: the network is for M = {M}, tail {tail}, not a full horizon of N = {N}")
         horizons[N] = M
+    return horizons
+
+
+def horizon_scaling(problem_ref: str, models: dict[int, str], out_dir: Path, steps: int) -> list[dict[str, Any]]:
+    """C baseline N against C NH (M, N - M), each N with its own network (M and N - M are the
+    network's, as its metadata records them), one interleaved pair per N."""
+    problem = load_problem(problem_ref)
+    horizons = scaling_horizons(problem, models)
     rows = []
     for N, model in sorted(models.items()):
         M = horizons[N]
@@ -142,6 +149,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     out_dir = Path(out_dir).absolute()
     check_output_path(out_dir)  # the builds go beneath it: refused now, not after the first build
     problem = load_problem(problem_ref)
+    if scaling:  # a wrong --scaling network is refused now, not after the closed loops
+        scaling_horizons(problem, scaling)
     N, M = problem.horizon, problem.short_horizon
     say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)
     result: dict[str, Any] = {"machine": machine.describe(), "steps": steps, "problem": problem.name,

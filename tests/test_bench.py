@@ -58,6 +58,9 @@ def test_scaling_only_takes_the_horizons_from_each_network(tmp_path):
     wrong = run_cli("bench", "--scaling-only", "--scaling", f"40={shipped}", "-o", tmp_path / "w")
     assert wrong.returncode != 0 and "M = 8, tail 22, not a full horizon of N = 40" in wrong.stderr
     assert not (tmp_path / "w").exists()  # refused before any build
+    full = run_cli("bench", "--scaling", f"40={shipped}", "-o", tmp_path / "f", timeout=120)
+    assert full.returncode != 0 and "not a full horizon of N = 40" in full.stderr  # the whole bench too, before its loops
+    assert not (tmp_path / "f").exists()
     assert "needs --scaling" in run_cli("bench", "--scaling-only", "-o", tmp_path / "n").stderr
     proc = run_cli("bench", "--scaling-only", "--scaling", f"30={shipped}", "--steps", 6, "-o", tmp_path / "s", "--json",
                    check=True)
