@@ -177,6 +177,30 @@ static double nhmpc_dot(int n, const double *restrict x, const double *restrict 
     return s;
 }
 
+/* out[k] = W[:, k]' x for the m columns of W (n x m, column-major), four at a time: x[i] is read
+ * once for four independent sums (nhmpc_dot's one sum waits on each addition), each still in the
+ * order of i (the same bits). */
+static void nhmpc_dots(int n, int m, const double *restrict W, const double *restrict x, double *restrict out)
+{
+    int k = 0, i;
+    for (; k + 4 <= m; k += 4) {
+        const double *w0 = W + k * n, *w1 = w0 + n, *w2 = w1 + n, *w3 = w2 + n;
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+        for (i = 0; i < n; ++i) {
+            const double xi = x[i];
+            s0 += w0[i] * xi;
+            s1 += w1[i] * xi;
+            s2 += w2[i] * xi;
+            s3 += w3[i] * xi;
+        }
+        out[k] = s0;
+        out[k + 1] = s1;
+        out[k + 2] = s2;
+        out[k + 3] = s3;
+    }
+    for (; k < m; ++k) out[k] = nhmpc_dot(n, W + k * n, x);
+}
+
 void nhmpc_mlp_eval(const nhmpc_mlp *m, const double *x, double *y, double *J, double *work)
 {
     const int n_in = m->dims[0], L = m->n_layers;
@@ -227,18 +251,26 @@ void nhmpc_mlp_curvature(const nhmpc_mlp *m, const double *c, double *H, double 
     for (j = 0; j < n_in * n_in; ++j) H[j] = 0.0;
     /* adjoint of h_{L-1}: W_L^T (out_std .* c) */
     for (i = 0; i < m->dims[L]; ++i) scaled[i] = m->out_std[i] * c[i];
-    for (k = 0; k < m->dims[L - 1]; ++k) adj[k] = nhmpc_dot(m->dims[L], m->W[L - 1] + k * m->dims[L], scaled);
+    nhmpc_dots(m->dims[L], m->dims[L - 1], m->W[L - 1], scaled, adj);
     for (l = L - 1; l >= 1; --l) {
         const int n = m->dims[l];
         const double *h = nhmpc_mlp_layer(m, work, l), *Z = h + n;
         for (i = 0; i < n; ++i) {
             const double d = 1.0 - h[i] * h[i];
-            const double s = -2.0 * adj[i] * h[i] * d; /* adj * tanh''(z) */
-            for (j = 0; j < n_in; ++j)
-                for (k = 0; k < n_in; ++k) H[k + j * n_in] += s * Z[i + j * n] * Z[i + k * n];
-            scaled[i] = adj[i] * d; /* adjoint of z_l */
+            scaled[i] = adj[i] * d;            /* adjoint of z_l */
+            adj[i] = -2.0 * adj[i] * h[i] * d; /* adj * tanh''(z): the layer's weight in H */
         }
-        if (l > 1)
-            for (k = 0; k < m->dims[l - 1]; ++k) adj[k] = nhmpc_dot(n, m->W[l - 1] + k * n, scaled);
+        /* H += Z' diag(adj) Z, its upper triangle (H's lower one mirrors it at the end), each
+         * entry summed in a register in the order of i */
+        for (j = 0; j < n_in; ++j)
+            for (k = 0; k <= j; ++k) {
+                const double *Zj = Z + j * n, *Zk = Z + k * n;
+                double acc = H[k + j * n_in];
+                for (i = 0; i < n; ++i) acc += adj[i] * Zj[i] * Zk[i];
+                H[k + j * n_in] = acc;
+            }
+        if (l > 1) nhmpc_dots(n, m->dims[l - 1], m->W[l - 1], scaled, adj);
     }
+    for (j = 0; j < n_in; ++j)
+        for (k = j + 1; k < n_in; ++k) H[k + j * n_in] = H[j + k * n_in];
 }
