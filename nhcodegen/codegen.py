@@ -150,9 +150,26 @@ def c_int_array(values) -> str:
 
 # ---- stage: export the CasADi functions ---------------------------------------------
 def _named(fn: ca.Function, name: str) -> ca.Function:
-    """Give a function its C name without changing what it computes (a thin MX call)."""
+    """Give a function its C name without changing what it computes (a thin MX call), as
+    one flat SX body where that stays small (_flattened)."""
+    fn = _flattened(fn)
     args = [ca.MX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
     return ca.Function(name, args, fn.call(args), fn.name_in(), fn.name_out())
+
+
+# An MX function's generated code runs every node of its graph at every call: the transposes,
+# projections and copies that assemble its blocks, and the cost's Hessian on the network's
+# outputs recomputed even where it is a constant. Expanded to SX, CasADi folds the constants and
+# leaves only arithmetic; SX inlines every call though, so a function whose stages are each a
+# large SX body (the dynamics' derivatives of a long horizon) stays MX, its stages called.
+FLAT_SX_BUDGET = 10_000  # SX instructions
+
+
+def _flattened(fn: ca.Function) -> ca.Function:
+    if not fn.is_a("MXFunction"):
+        return fn
+    flat = fn.expand()
+    return flat if flat.n_instructions() <= FLAT_SX_BUDGET else fn
 
 
 def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = options.SOLVER_IPOPT) -> dict[str, ca.Function]:
@@ -164,7 +181,7 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
         fns = {f"{name}_{n}": _named(nlp[n], f"{name}_{n}") for n in NLP_FUNCTIONS}
     else:
         fns = {f"{name}_{n}": _named(split[n], f"{name}_{n}") for n in (*NLP_FUNCTIONS, "tail_adjoint")}
-        relaxed = ocp.relaxed()
+        relaxed = ocp.relaxed() if solver == options.SOLVER_IPOPT else None  # lazy_tail_rows: IPOPT's only
         if relaxed is not None:  # f and grad_f are the same; g, its Jacobian and the Hessian lose the tail rows
             rsplit = relaxed.split_functions()
             fns.update({f"{name}_relaxed_{n}": _named(rsplit[n], f"{name}_relaxed_{n}")
@@ -173,7 +190,7 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
         fns[f"{name}_nlp_hess_gn"] = _named(ocp.gauss_newton_hessian(), f"{name}_nlp_hess_gn")
     step = ocp.problem.step_function()
     fns[f"{name}_step"] = _named(step, f"{name}_step")
-    if ocp.tail_function is not None:
+    if ocp.tail_function is not None and solver == options.SOLVER_IPOPT:  # the SQP controllers: the MLP kernel's y
         fns[f"{name}_tail_states"] = _named(ocp.tail_function, f"{name}_tail_states")
     return fns
 

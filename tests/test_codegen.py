@@ -126,6 +126,28 @@ def test_every_generated_function_matches_casadi(nh_ocp, nh_sources, tmp_path):
                 assert np.max(np.abs(g - r) / scale) < 1e-12, name
 
 
+def test_small_functions_are_generated_flat_with_the_same_values(nh_ocp):
+    """Functions whose SX form is small are generated as SX (no MX glue at run time), the large
+    ones (the pendulum's exact Hessian: eight stages of RK4 second derivatives) stay MX; each
+    flattened one computes what the MX one does."""
+    split = nh_ocp.split_functions()
+    flat = {n: codegen._flattened(f) for n, f in split.items()}
+    assert flat["nlp_grad_f"].is_a("SXFunction") and flat["nlp_f"].is_a("SXFunction")
+    assert flat["nlp_hess_l"] is split["nlp_hess_l"] and split["nlp_hess_l"].expand().n_instructions() > codegen.FLAT_SX_BUDGET
+    seed = 3
+    print("seed", seed)
+    rng = np.random.default_rng(seed)
+    for name, fn in flat.items():
+        if fn is split[name]:
+            continue
+        for _ in range(3):
+            inputs = [ca.DM(fn.sparsity_in(i), rng.uniform(-2, 2, fn.sparsity_in(i).nnz())) for i in range(fn.n_in())]
+            for got, ref in zip(fn.call(inputs), split[name].call(inputs)):
+                assert got.sparsity() == ref.sparsity(), name
+                r = np.asarray(ref.nonzeros())
+                assert np.max(np.abs(np.asarray(got.nonzeros()) - r) / np.maximum(np.abs(r), 1.0)) < 1e-12, name
+
+
 class _CMLP(ctypes.Structure):
     _fields_ = [("n_layers", ctypes.c_int), ("dims", ctypes.POINTER(ctypes.c_int)),
                 ("W", ctypes.POINTER(ctypes.POINTER(ctypes.c_double))), ("b", ctypes.POINTER(ctypes.POINTER(ctypes.c_double))),
