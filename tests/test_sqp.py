@@ -35,6 +35,25 @@ def test_rti_closed_loop_stays_in_the_box(nh_rti, pendulum):
     assert loop.iterations[0] > 5 and warm.min() == 1 and warm.max() <= 5 and np.mean(warm == 1) > 0.5
 
 
+def test_rti_plan_tail_is_the_network_at_the_plans_x_M(nh_rti, pendulum):
+    """get_trajectory's tail is the network at the plan's x_M: at each step, whether the solve
+    ended where the network was last evaluated (the model error's point, reused) or not (one step
+    at rti_max_iter 1: evaluated again)."""
+    from nhcodegen.network import load_network
+
+    net = load_network(nh_rti / "network.npz")
+    for rti_max_iter in (5, 1):
+        with CController(nh_rti) as c:
+            assert c.set_option("rti_max_iter", rti_max_iter) == 0
+            x = np.asarray(pendulum.x_init, dtype=float)
+            for _ in range(30):
+                u, _ = c(x)
+                xs, _ = c.predicted()
+                M = c.api.const("M")
+                np.testing.assert_allclose(xs[M + 1:].ravel(), net(xs[M]), rtol=1e-12, atol=1e-12)
+                x = np.asarray(pendulum.step_function()(x, u)).ravel()
+
+
 def test_rti_with_one_step_per_solve_is_classic_rti(nh_rti, pendulum):
     """rti_max_iter 1: exactly one step per warm solve; the further steps of the default bring J
     closer to the IPOPT controller's (the swing-up's J is lower with one step, by the tail's
