@@ -8,15 +8,15 @@ lbw <= w <= ubw`` (:class:`nhcodegen.ocp.OCP`) is the QP in the step d::
 with A = dg/dw and H the Hessian of the Lagrangian (``exact``) or of the objective alone with
 the network's own curvature dropped (``gauss-newton``: 2Q, 2R and J' d2cost J, always positive
 semidefinite). The new iterate is w + d with the QP's multipliers (a full step: RTI takes one
-such step per sampling instant, and a further one, at most RTI_MAX_ITER in all, only where
+such step per sampling instant, and a further one, at most rti_max_iter in all, only where
 :func:`model_error` says the step's linearisation did not hold; SQP repeats it until the step
 vanishes).
 
 The generated C controller (``templates/nhmpc_sqp.c.j2``) evaluates the same functions
 (``codegen.generated_functions``: with a network the split functions, whose y, J and
-curvature the runtime's MLP kernel computes) and solves the same QP; :class:`PythonSQP` is its
-twin, built on the same CasADi functions and a CasADi ``qpsol``, so ``verify`` can compare
-every step's QP solution.
+curvature the runtime's MLP kernel computes) and solves the same QP; :func:`verify_sqp` builds
+each step's QP again from the same CasADi functions at the C controller's iterates and solves it
+with a CasADi ``qpsol``, so every step's QP solution is compared.
 """
 
 from __future__ import annotations
@@ -28,28 +28,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .controllers import SolveInfo, safe_input
-from .ocp import OCP, project_x0, x0_outside_box
+from .ocp import OCP, project_x0
 from . import options
 from .options import WARM_MU_INIT, WARM_PUSH
 
 SOLVERS = ("ipopt", "rti", "sqp")  # nhcodegen build --solver
-HESSIANS = ("exact", "gauss-newton")
-# the C controllers' defaults, from the one table of options (nhcodegen/options.py)
-_RTI, _SQP = options.defaults(True, options.SOLVER_RTI), options.defaults(True, options.SOLVER_SQP)
-# SQP to convergence: stop when the step's infinity norm is below this (scaled by max(1, |w|))
-SQP_STEP_TOL = _SQP["sqp_tol"]
-SQP_MAX_ITER = int(_SQP["sqp_max_iter"])
-# RTI: full steps per warm solve at most, and the model error above which another is taken
-# (:func:`model_error`)
-RTI_MAX_ITER = int(_RTI["rti_max_iter"])
-RTI_MODEL_TOL = _RTI["rti_model_tol"]
-# SQP: the same phase first in every warm solve, then to convergence
-SQP_PHASE_MAX_ITER = int(_SQP["rti_max_iter"])
-SQP_PHASE_MODEL_TOL = _SQP["rti_model_tol"]
-LINE_SEARCH_MAX = 30
-ARMIJO = 1e-4
-MERIT_EPS = 1e-12
+# SQP to convergence: a step whose infinity norm (scaled by max(1, |w|)) is below this ends the
+# solve (the C controllers' default, from the one table of options, nhcodegen/options.py)
+SQP_STEP_TOL = options.defaults(True, options.SOLVER_SQP)["sqp_tol"]
 
 
 @dataclasses.dataclass
@@ -155,105 +141,6 @@ def solve_qp(qp: QP, solver: str = "qrqp") -> dict[str, np.ndarray]:
     r = s(h=H, g=qp.g, a=A, lba=qp.lba, uba=qp.uba, lbx=qp.lbx, ubx=qp.ubx)
     return {"x": np.asarray(r["x"]).reshape(-1), "lam_a": np.asarray(r["lam_a"]).reshape(-1),
             "lam_x": np.asarray(r["lam_x"]).reshape(-1), "success": bool(s.stats().get("success", False))}
-
-
-class PythonSQP:
-    """The SQP/RTI controller in Python: the C controller's twin (same warm start, same steps)."""
-
-    backend = "python"
-
-    def __init__(self, ocp: OCP, solver: str = "rti", hessian: str = "gauss-newton", qp_solver: str = "qpoases",
-                 max_iter: int = SQP_MAX_ITER):
-        self.ocp, self.problem, self.name = ocp, ocp.problem, ocp.spec.controller
-        self.mode, self.hessian, self.qp_solver, self.max_iter = solver, hessian, qp_solver, max_iter
-        self.fns = StepFunctions(ocp)
-        self.reset()
-
-    def reset(self) -> None:
-        self.w: np.ndarray | None = None
-        self.lam_g = np.zeros(self.ocp.n_g)
-        self.lam_x = np.zeros(self.ocp.n_w)
-        self.failures = 0
-        self.nu = 0.0
-        self.steps: list[dict[str, Any]] = []  # the QPs of the last solve and their solutions
-
-    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, SolveInfo]:
-        x = np.asarray(x, dtype=float).reshape(-1)
-        ocp = self.ocp
-        if x.shape != (self.problem.nx,) or not np.isfinite(x).all() or x0_outside_box(self.problem, x):
-            return self._fail(SolveInfo(False, "Invalid_X0", 0, 0.0))
-        x = project_x0(self.problem, x)
-        t0 = time.perf_counter()
-        cold = self.w is None
-        if cold:
-            w, lam_g, lam_x = ocp.initial_guess(x), np.zeros(ocp.n_g), np.zeros(ocp.n_w)
-        else:
-            w = ocp.shift(self.w)
-            lam_g, lam_x = ocp.shift_duals(self.lam_g, self.lam_x)
-        w[ocp.x_index[0]] = x
-        rti_warm = self.mode == "rti" and not cold
-        iters = RTI_MAX_ITER if rti_warm else self.max_iter
-        # a warm solve's real-time-iteration phase: full Gauss-Newton steps while the model error is large
-        phase = not cold
-        phase_max, phase_tol = (RTI_MAX_ITER, RTI_MODEL_TOL) if self.mode == "rti" else (SQP_PHASE_MAX_ITER, SQP_PHASE_MODEL_TOL)
-        self.steps = []
-        ok = False
-        for it in range(iters):
-            qp = self.fns.qp(w, x, lam_g, "gauss-newton" if phase else self.hessian)
-            sol = solve_qp(qp, self.qp_solver)
-            self.steps.append({"qp": qp, "sol": sol})
-            if not sol["success"] or not np.isfinite(sol["x"]).all():
-                ok = False
-                break
-            d = sol["x"]
-            t = 1.0 if phase else self.line_search(w, x, d, qp, sol)
-            w_old, w = w, w + t * d
-            lam_g, lam_x = lam_g + t * (sol["lam_a"] - lam_g), lam_x + t * (sol["lam_x"] - lam_x)
-            ok = True
-            if np.max(np.abs(d) / np.maximum(1.0, np.abs(w_old))) <= SQP_STEP_TOL:
-                break
-            if phase:
-                last = it + 1 >= (iters if rti_warm else phase_max)
-                small = not last and model_error(self.fns, ocp, qp, sol["lam_a"], w_old, d, x) <= phase_tol
-                if rti_warm and small:
-                    break
-                phase = not (last or small)
-        elapsed = time.perf_counter() - t0
-        if not ok:
-            return self._fail(SolveInfo(False, "QP_Failed", len(self.steps), elapsed))
-        self.w, self.lam_g, self.lam_x, self.failures = w, lam_g, lam_x, 0
-        info = SolveInfo(True, "Solve_Succeeded", len(self.steps), elapsed, self.fns.objective(w, x))
-        return np.clip(ocp.inputs(w)[0], self.problem.u_lb, self.problem.u_ub), info
-
-    def violation(self, w: np.ndarray, p: np.ndarray) -> float:
-        g = self.fns.constraints(w, p)
-        return float(np.sum(np.maximum(0, self.ocp.lbg - g) + np.maximum(0, g - self.ocp.ubg)))
-
-    def line_search(self, w, p, d, qp: QP, sol) -> float:
-        """Backtracking on the l1 merit f + nu |viol(g)|_1 (Armijo); nu grows with the multipliers."""
-        self.nu = max(getattr(self, "nu", 0.0), 1.1 * float(np.max(np.abs(sol["lam_a"]), initial=0.0)))
-        v0 = self.violation(w, p)
-        phi0 = self.fns.objective(w, p) + self.nu * v0
-        slope = min(float(qp.g @ d) - self.nu * v0, 0.0)
-        t = 1.0
-        if -slope <= MERIT_EPS * (1.0 + abs(phi0)):  # the merit cannot judge the step: take it
-            return t
-        for _ in range(LINE_SEARCH_MAX):
-            wt = w + t * d
-            if self.fns.objective(wt, p) + self.nu * self.violation(wt, p) <= phi0 + ARMIJO * t * slope:
-                return t
-            t *= 0.5
-        return t
-
-    def _fail(self, info: SolveInfo) -> tuple[np.ndarray, SolveInfo]:
-        plan = None if self.w is None else self.ocp.inputs(self.w)
-        u = safe_input(self.problem, plan, self.failures)
-        if self.w is not None:
-            self.failures += 1
-        return u, info
-
-    def predicted_states(self) -> np.ndarray | None:
-        return None if self.w is None else self.ocp.states(self.w)
 
 
 def stage_blocks(ocp: OCP, qp: QP) -> dict[str, np.ndarray]:
