@@ -20,6 +20,7 @@ import numpy as np
 
 from .controllers import Controller
 from .errors import NhError
+from .parallel import progress_bar
 from .problem import Problem
 
 # Violations below this are the solver's own tolerance (IPOPT relaxes bounds by
@@ -147,12 +148,7 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
     states, inputs, times, iters, statuses = [x.copy()], [], [], [], []
     in_force = [params]
     failure = None
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc=f"{controller.name} [{controller.backend}]", unit="step", leave=False)
-    try:
+    with progress_bar(progress, steps, f"{controller.name} [{controller.backend}]", "step", leave=False) as bar:
         for t in range(steps):
             now = schedule.at(t * problem.ts)
             if params is not None and not np.array_equal(now, params):
@@ -173,9 +169,6 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
             inputs.append(u.copy())
             if bar:
                 bar.update()
-    finally:
-        if bar:
-            bar.close()
     return ClosedLoop(problem, controller.name, controller.backend, steps, np.array(states),
                       np.array(inputs).reshape(-1, problem.nu), np.array(times), np.array(iters, dtype=int),
                       statuses, failure, None if params is None else np.array(in_force))

@@ -30,7 +30,7 @@ from . import variants
 from .dataset import Dataset, load_dataset
 from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
-from .parallel import open_runner
+from .parallel import open_runner, progress_bar
 from .network import MLP
 from .problem import Problem, as_problem, check_same_problem
 
@@ -330,22 +330,17 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     created = not out_dir.exists()
     ensure_writable_dir(out_dir, "-o")
     workers = min(seeds, workers or os.cpu_count() or 1)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=seeds * spec.epochs, desc=f"train {spec.kind}", unit="epoch", smoothing=0.05)
     t0 = time.perf_counter()
     losses: dict[int, float] = {}
-
-    def show(message: tuple[int, int, float]) -> None:
-        seed, epochs, loss = message
-        losses[seed] = loss
-        bar.update(epochs)
-        bar.set_postfix(loss=f"{min(losses.values()):.2e}")
-
     try:
-        with open_runner(workers, scheduler) as runner:
+        with progress_bar(progress, seeds * spec.epochs, f"train {spec.kind}", "epoch", smoothing=0.05) as bar, \
+                open_runner(workers, scheduler) as runner:
+            def show(message: tuple[int, int, float]) -> None:
+                seed, epochs, loss = message
+                losses[seed] = loss
+                bar.update(epochs)
+                bar.set_postfix(loss=f"{min(losses.values()):.2e}")
+
             workers = runner.workers
             results = runner.map(seed_job, [(spec, s) for s in range(first_seed, first_seed + seeds)], initializer=init_worker,
                                  initargs=(str(Path(data_path).absolute()),), on_message=show if bar else None)
@@ -354,9 +349,6 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
             with contextlib.suppress(OSError):
                 out_dir.rmdir()
         raise
-    finally:
-        if bar:
-            bar.close()
     elapsed = time.perf_counter() - t0
     results.sort(key=lambda r: (rank_key(r["closed_loop"]), r["seed"]))
     kept = results[:keep]

@@ -28,6 +28,7 @@ from .codegen import NETWORK_FILE
 from .models import controller_network
 from .network import load_network
 from .ocp import OCP, OCPSpec
+from .parallel import progress_bar
 from .variants import NETWORK_KIND
 from .problem import check_same_problem, unit_suffix
 from .simulate import run_closed_loop
@@ -96,50 +97,44 @@ def lockstep(problem, py, c: CController, steps: int, progress: bool = False, c_
     x = problem.x_init.copy()
     params = None
     rec: dict[str, list] = {k: [] for k in ("states", "c_time", "py_time", "c_iter", "py_iter", "same", "du", "dobj", "dtraj", "ok")}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc="verify lockstep", unit="step", leave=False)
-    for t in range(steps):
-        if schedule is not None and problem.n_p:
-            now = schedule.at(t * problem.ts)
-            if params is None or not np.array_equal(now, params):
-                params = now
-                py.set_parameters(params)
-                c.set_parameters(params)
-        if c_first_on_odd and t % 2:
-            u_py, i_py = py(x)
-            u_c, i_c = c(x)
-        else:
-            u_c, i_c = c(x)
-            u_py, i_py = py(x)
-        rec["states"].append(x.copy())
-        rec["c_time"].append(i_c.solve_time)
-        rec["py_time"].append(i_py.solve_time)
-        rec["c_iter"].append(i_c.iterations)
-        rec["py_iter"].append(i_py.iterations)
-        rec["same"].append(i_c.success == i_py.success)
-        rec["ok"].append(i_c.success and i_py.success)
-        rec["du"].append(float(np.max(np.abs(u_c - u_py) / np.maximum(1.0, np.abs(u_py)))))
-        rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
-        pred_c = c.predicted()
-        if i_py.success and pred_c is not None:
-            xs_py = py.ocp.states(py.w_opt, py.params)
-            us_py = py.ocp.inputs(py.w_opt)
-            # scaled by max(1, |value|): an input on its bound (80 N) may differ by IPOPT's
-            # bound relaxation (1e-8 relative) between IPOPT versions
-            scaled = [np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))) for a, b in ((pred_c[0], xs_py), (pred_c[1], us_py))]
-            rec["dtraj"].append(float(max(scaled)))
-        else:
-            rec["dtraj"].append(0.0)
-        if bar:
-            bar.update()
-        if not i_py.success:
-            break
-        x = plant(x, u_py, params)
-    if bar:
-        bar.close()
+    with progress_bar(progress, steps, "verify lockstep", "step", leave=False) as bar:
+        for t in range(steps):
+            if schedule is not None and problem.n_p:
+                now = schedule.at(t * problem.ts)
+                if params is None or not np.array_equal(now, params):
+                    params = now
+                    py.set_parameters(params)
+                    c.set_parameters(params)
+            if c_first_on_odd and t % 2:
+                u_py, i_py = py(x)
+                u_c, i_c = c(x)
+            else:
+                u_c, i_c = c(x)
+                u_py, i_py = py(x)
+            rec["states"].append(x.copy())
+            rec["c_time"].append(i_c.solve_time)
+            rec["py_time"].append(i_py.solve_time)
+            rec["c_iter"].append(i_c.iterations)
+            rec["py_iter"].append(i_py.iterations)
+            rec["same"].append(i_c.success == i_py.success)
+            rec["ok"].append(i_c.success and i_py.success)
+            rec["du"].append(float(np.max(np.abs(u_c - u_py) / np.maximum(1.0, np.abs(u_py)))))
+            rec["dobj"].append(abs(i_c.objective - i_py.objective) / max(1.0, abs(i_py.objective)) if i_py.success else 0.0)
+            pred_c = c.predicted()
+            if i_py.success and pred_c is not None:
+                xs_py = py.ocp.states(py.w_opt, py.params)
+                us_py = py.ocp.inputs(py.w_opt)
+                # scaled by max(1, |value|): an input on its bound (80 N) may differ by IPOPT's
+                # bound relaxation (1e-8 relative) between IPOPT versions
+                scaled = [np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))) for a, b in ((pred_c[0], xs_py), (pred_c[1], us_py))]
+                rec["dtraj"].append(float(max(scaled)))
+            else:
+                rec["dtraj"].append(0.0)
+            if bar:
+                bar.update()
+            if not i_py.success:
+                break
+            x = plant(x, u_py, params)
     return Lockstep(np.array(rec["states"]), np.array(rec["c_time"]), np.array(rec["py_time"]), np.array(rec["c_iter"]),
                     np.array(rec["py_iter"]), np.array(rec["same"]), np.array(rec["du"]), np.array(rec["dobj"]),
                     np.array(rec["dtraj"]), np.array(rec["ok"], dtype=bool))
