@@ -271,7 +271,11 @@ def network_metadata(problem: Problem, spec: TrainSpec, result: dict[str, Any], 
             "data_hash": data_hash, "data_command": data_command, "train_command": train_command,
             "training": {**dataclasses.asdict(spec), "hidden": list(spec.hidden), "seed": result["seed"], "seeds": seeds,
                          "keep": keep, "seconds": result["train_seconds"]},
-            "metrics": result["metrics"], "closed_loop": result["closed_loop"], **extra}
+            "metrics": result["metrics"], "closed_loop": result["closed_loop"],
+            # the record scripts/anchor_network.py writes too: the output shift, and the command that made it
+            **({"anchor": {"shift": result["anchor_shift"], "command": train_command}}
+               if result.get("anchor_shift") is not None else {}),
+            **extra}
 
 
 def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, progress=None) -> dict[str, Any]:
@@ -285,12 +289,10 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
         net.metadata["parameters"] = list(problem.parameters)
     seconds = time.perf_counter() - t0
     metrics = evaluate(net, problem, data, spec.kind, float(data.meta["gamma"]))
-    if anchor_shift is not None:
-        metrics["anchor_shift"] = anchor_shift
     cl = closed_loop_rank(net, problem, spec.kind, data.horizon, data.tail)
     return {"seed": seed, "weights": net.weights, "biases": net.biases,
             "scaling": (net.in_mean, net.in_std, net.out_mean, net.out_std),
-            "metrics": metrics, "closed_loop": cl, "train_seconds": seconds}
+            "metrics": metrics, "closed_loop": cl, "train_seconds": seconds, "anchor_shift": anchor_shift}
 
 
 def seed_job(args: tuple[TrainSpec, int]) -> dict[str, Any]:

@@ -128,6 +128,29 @@ def test_anchor_maps_the_reference_onto_its_own_tail(pendulum):
     np.testing.assert_allclose(net(x) - before, np.broadcast_to(tail - before_ref, before.shape), atol=1e-12)
 
 
+def test_train_anchor_records_what_the_script_records(small_dataset, pendulum, tmp_path):
+    """train --anchor and scripts/anchor_network.py leave the same record in the network file
+    (metadata "anchor": the shift and the command), so the script refuses a network trained
+    anchored as already anchored."""
+    import subprocess
+    import sys
+
+    from conftest import REPO, run_cli
+
+    out = tmp_path / "nets"
+    run_cli("train", "--data", small_dataset, "--kind", "state", "--epochs", "3", "--seeds", "1", "--keep", "1",
+            "--anchor", "-o", out, check=True)
+    (path,) = out.glob("*.npz")
+    net = load_network(path)
+    record = net.metadata["anchor"]
+    assert set(record) == {"shift", "command"} and record["shift"] > 0.0
+    assert record["command"] == net.metadata["train_command"] and "--anchor" in record["command"]
+    np.testing.assert_allclose(net(pendulum.x_ref), np.tile(pendulum.x_ref, 22), atol=1e-12)
+    again = subprocess.run([sys.executable, str(REPO / "scripts" / "anchor_network.py"), str(path), str(tmp_path / "b.npz")],
+                           capture_output=True, text=True)
+    assert again.returncode != 0 and "already anchored" in again.stderr and not (tmp_path / "b.npz").exists()
+
+
 def test_anchor_refused_where_it_cannot_hold():
     from nhcodegen.errors import NhError
     from nhcodegen.problem import load_problem
