@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 from nhcodegen.bind import CController
 from nhcodegen.problem import load_problem
+from nhcodegen.simulate import run_closed_loop
 
 
 def main(argv: list[str]) -> int:
@@ -33,19 +32,12 @@ def main(argv: list[str]) -> int:
                 if c.set_option(name, float(value)) != 0:
                     print(f"error: {path}: option {item} refused", file=sys.stderr)
                     return 1
-            plant, x, iters, cost, failed = problem.plant(), problem.x_init.copy(), [], 0.0, None
-            for t in range(steps):
-                u, info = c(x)
-                iters.append(info.iterations)
-                if not info.success:
-                    failed = t
-                    break
-                cost += problem.stage_cost(x, u)
-                x = plant(x, u)
-        it = np.array(iters)
+            loop = run_closed_loop(problem, c, steps=steps)
+        it = loop.iterations
         phases = " | ".join(str(int(it[a:b].sum())) for a, b in zip(edges[:-1], edges[1:]))
+        failed = loop.first_failure_step
         note = f" (failed at step {failed})" if failed is not None else ""
-        print(f"| {spec}{note} | {phases} | {int(it.sum())} | {cost:.6f} | {int(it.max())} |", flush=True)
+        print(f"| {spec}{note} | {phases} | {int(it.sum())} | {loop.cost:.6f} | {int(it.max())} |", flush=True)
     return 0
 
 
