@@ -1,4 +1,4 @@
-"""SQP and real-time iteration (RTI) of an OCP: the QP of each step, and the Python twin.
+"""SQP and real-time iteration (RTI) of an OCP: the QP of each step, and its check against qpsol.
 
 One SQP step at the iterate (w, lam_g) of the NLP ``min f(w) s.t. lbg <= g(w) <= ubg,
 lbw <= w <= ubw`` (:class:`nhcodegen.ocp.OCP`) is the QP in the step d::
@@ -40,7 +40,7 @@ SQP_STEP_TOL = options.defaults(True, options.SOLVER_SQP)["sqp_tol"]
 
 @dataclasses.dataclass
 class QP:
-    """The QP of one step (dense, for the twin): H full symmetric."""
+    """The QP of one step (dense, for the Python check of each C step): H full symmetric."""
     H: np.ndarray
     g: np.ndarray
     A: np.ndarray

@@ -265,7 +265,7 @@ def test_static_workspace_build_needs_only_libm_and_string_functions(nh_rti, tmp
         nm = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
         undefined |= {line.split()[-1] for line in nm.splitlines() if line.split()[:1] == ["U"]}
     external = {u for u in undefined if not u.startswith("nhmpc_")}
-    assert external <= {"memcpy", "memset", "strcmp", "sqrt", "sin", "cos", "sincos", "tanh", "fabs"}, external
+    assert external <= {"memcpy", "memset", "memcmp", "strcmp", "sqrt", "sin", "cos", "sincos", "tanh", "fabs"}, external
 
 
 def test_rti_reset_leaves_nothing_of_the_run_before(nh_rti, quad_rti, pendulum):
