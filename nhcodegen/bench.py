@@ -14,8 +14,11 @@ import gc
 import json
 import os
 import resource
+import shutil
+import subprocess
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +26,7 @@ import numpy as np
 
 from . import machine
 from .options import defaults as option_defaults
-from .bind import CController
+from .bind import CController, build_name, read_manifest
 from .build import build, check_output_path
 from .codegen import BuildSettings
 from .controllers import PythonMPC
@@ -141,9 +144,50 @@ def format_scaling(rows: list[dict[str, Any]], steps: int) -> list[str]:
     return lines
 
 
+# the builds whose instructions `bench --instructions` counts, and the ratios it forms (baseline over nh)
+INSTRUCTION_PAIRS = (("c_baseline", "c_nh"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp"))
+
+
+def _callgrind_instructions(main: Path, steps: int) -> int:
+    """Instructions (callgrind's Ir) of ``main STEPS``: the build's own closed loop from x_init."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "callgrind.out"
+        proc = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", str(main), str(steps)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0 or not out.is_file():
+            raise NhError(f"bench --instructions: valgrind on {main} failed: {proc.stderr.strip().splitlines()[-1:]}")
+        for line in out.read_text().splitlines():
+            if line.startswith("summary:"):
+                return int(line.split()[1])
+    raise NhError(f"bench --instructions: no instruction count in valgrind's output for {main}")
+
+
+def check_instructions(steps: int) -> None:
+    """Refuse ``bench --instructions`` before any build when it cannot count."""
+    if shutil.which("valgrind") is None:
+        raise NhError("bench --instructions: valgrind not found; install it (apt-get install valgrind, or scripts/setup.sh)")
+    if steps < 2:
+        raise NhError(f"bench --instructions: --steps {steps}: needs at least 2 (a warm solve after the first)")
+
+
+def instruction_counts(builds: dict[str, Path], steps: int) -> dict[str, Any]:
+    """Instructions per warm solve of each build's closed loop (its main_NAME: the problem's plant
+    from x_init), (Ir(STEPS) - Ir(1)) / (STEPS - 1) under valgrind's callgrind: the cold first
+    solve and the program's set-up cancel, and the count is the same on any load. Two at a time."""
+    check_instructions(steps)
+    mains = {name: d / f"main_{build_name(read_manifest(d))}" for name, d in builds.items()}
+    jobs = [(name, n) for name in mains for n in (1, steps)]
+    with ThreadPoolExecutor(max_workers=2) as pool:  # valgrind runs one core per process
+        counts = dict(zip(jobs, pool.map(lambda job: _callgrind_instructions(mains[job[0]], job[1]), jobs)))
+    per_solve = {name: (counts[(name, steps)] - counts[(name, 1)]) / (steps - 1) for name in mains}
+    return {"steps": steps, "per_warm_solve": per_solve,
+            "ratios": {f"{slow}_over_{fast}": per_solve[slow] / per_solve[fast]
+                       for slow, fast in INSTRUCTION_PAIRS if slow in per_solve and fast in per_solve}}
+
+
 def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = False, progress: bool = True,
           datagen_samples: int = 1000, train_epochs: int = 50, problem_ref: str = "pendulum",
-          model: str | None = None, scaling: dict[int, str] | None = None) -> dict[str, Any]:
+          model: str | None = None, scaling: dict[int, str] | None = None, instructions: bool = False) -> dict[str, Any]:
     """The figures for any problem: NH (M, N - M) with its shipped or given network against the
     baseline N, both the problem's own horizons."""
     out_dir = Path(out_dir).absolute()
@@ -151,6 +195,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     problem = load_problem(problem_ref)
     if scaling:  # a wrong --scaling network is refused now, not after the closed loops
         scaling_horizons(problem, scaling)
+    if instructions:
+        check_instructions(steps)
     N, M = problem.horizon, problem.short_horizon
     say = (lambda msg: print(f"bench: {msg}", flush=True)) if progress else (lambda msg: None)
     result: dict[str, Any] = {"machine": machine.describe(), "steps": steps, "problem": problem.name,
@@ -225,6 +271,10 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
             if isinstance(c, CController):
                 c.close()
     result["runtime_defaults"] = option_defaults(tail_rows=True)
+    if instructions:
+        say(f"instructions per warm solve (valgrind callgrind, {steps} steps)")
+        result["instructions"] = instruction_counts(
+            {"c_nh": nh_dir, "c_baseline": base_dir, **{f"c_{key}": d for key, d in sqp_dirs.items()}}, steps)
     if scaling:
         say(f"horizon scaling: N = {', '.join(map(str, sorted(scaling)))}")
         result["horizon_scaling"] = horizon_scaling(problem_ref, scaling, out_dir, steps)
@@ -300,6 +350,11 @@ def format_table(r: dict[str, Any]) -> str:
                  "first with that many IPOPT iterations (how many steps))")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
+    if r.get("instructions"):
+        ins = r["instructions"]
+        lines += ["", f"instructions per warm solve (valgrind callgrind of main_NAME {ins['steps']}; load-independent):",
+                  "  " + ", ".join(f"{k} {v / 1e6:.3f} M" for k, v in ins["per_warm_solve"].items())]
+        lines += [f"  {k:<38}{v:>7.2f}x" for k, v in ins["ratios"].items()]
     if r.get("horizon_scaling"):
         lines += ["", *format_scaling(r["horizon_scaling"], r["steps"])]
     verdict = nh_verdict(r)

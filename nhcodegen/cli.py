@@ -164,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also a horizon-scaling table: C baseline N against C nh (M, N - M), each N with its own state "
                    "network (M and N - M are the network's)")
     p.add_argument("--scaling-only", action="store_true", help="only the --scaling table, none of the other figures")
+    p.add_argument("--instructions", action="store_true",
+                   help="also the instructions per warm solve of the C builds and their baseline / nh ratios (valgrind's "
+                   "callgrind of each build's own closed loop: the same on any load)")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="instead of the figures above: how late max_wall_time SECONDS acts, over --starts random states of the box")
     p.add_argument("--starts", type=int, default=10000, help="random states of --time-limit")
@@ -510,7 +513,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps({"steps": args.steps, "horizon_scaling": rows}) if args.json else "\n".join(format_scaling(rows, args.steps)))
         return 0
     r = bench(args.output, args.steps, args.full, progress=not args.json, datagen_samples=args.datagen_samples,
-              train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model, scaling=scaling or None)
+              train_epochs=args.train_epochs, problem_ref=args.problem, model=args.model, scaling=scaling or None,
+              instructions=args.instructions)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

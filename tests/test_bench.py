@@ -12,7 +12,7 @@ from conftest import REPO, run_cli
 def test_bench_json_is_well_formed(tmp_path):
     shipped = REPO / "nhcodegen" / "data" / "pendulum_state_8_22.npz"
     proc = run_cli("bench", "--steps", 15, "--datagen-samples", 40, "--train-epochs", 2, "-o", tmp_path / "b", "--json",
-                   "--problem", "pendulum", "--model", shipped, check=True, timeout=900)
+                   "--problem", "pendulum", "--model", shipped, "--instructions", check=True, timeout=900)
     r = json.loads(proc.stdout)
     assert r["problem"] == "pendulum" and r["horizons"] == {"N": 30, "M": 8} and r["model"] == str(shipped)
     # the IPOPT floor: per step the solve minus the time in the generated functions
@@ -42,6 +42,14 @@ def test_bench_json_is_well_formed(tmp_path):
     assert set(r["datagen"]) == {"c", "python"} and r["training"]["epochs"] == 2
     assert all(d["samples"] == 40 and d["projected"] and d["seconds"] > 0 for d in r["datagen"].values())
     assert r["build_from_scratch_s"] > 0 and r["machine"]["cores"] >= 1
+    # instructions per warm solve (callgrind): every C build, the pure-C solvers far below IPOPT's
+    ins = r["instructions"]
+    assert ins["steps"] == 15 and set(ins["per_warm_solve"]) == {"c_nh", "c_baseline", "c_nh_rti", "c_baseline_rti",
+                                                                 "c_nh_sqp", "c_baseline_sqp"}
+    per = ins["per_warm_solve"]
+    assert 0 < per["c_nh_rti"] < per["c_nh_sqp"] < per["c_nh"] and 0 < per["c_baseline_rti"] < per["c_baseline"]
+    assert ins["ratios"] == {f"{a}_over_{b}": per[a] / per[b] for a, b in
+                             (("c_baseline", "c_nh"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp"))}
     # the table of a result read back, with a loop that stopped at its first solve (no largest
     # solve after it): printed with a dash, not a crash
     from nhcodegen.bench import format_table
@@ -49,8 +57,11 @@ def test_bench_json_is_well_formed(tmp_path):
     loops["c_nh_rti"]["solve_ms"]["max_after_first"] = None
     row = next(line for line in format_table(r).splitlines() if line.startswith("c_nh_rti "))
     assert row.split()[5] == "-"
+    assert "c_baseline_rti_over_c_nh_rti" in format_table(r).split("instructions per warm solve")[1]
     text = run_cli("bench", "--steps", 0).stderr
     assert "--steps 0" in text
+    one = run_cli("bench", "--steps", 1, "--instructions", "-o", tmp_path / "one")
+    assert one.returncode != 0 and "needs at least 2" in one.stderr and not (tmp_path / "one").exists()
 
 
 def test_scaling_only_takes_the_horizons_from_each_network(tmp_path):
