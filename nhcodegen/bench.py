@@ -26,7 +26,7 @@ import numpy as np
 
 from . import machine
 from .options import defaults as option_defaults
-from .bind import CController, build_name, read_manifest
+from .bind import CController, main_program
 from .build import build, check_output_path
 from .codegen import BuildSettings
 from .controllers import PythonMPC
@@ -175,7 +175,7 @@ def instruction_counts(builds: dict[str, Path], steps: int) -> dict[str, Any]:
     from x_init), (Ir(STEPS) - Ir(1)) / (STEPS - 1) under valgrind's callgrind: the cold first
     solve and the program's set-up cancel, and the count is the same on any load. Two at a time."""
     check_instructions(steps)
-    mains = {name: d / f"main_{build_name(read_manifest(d))}" for name, d in builds.items()}
+    mains = {name: main_program(d) for name, d in builds.items()}
     jobs = [(name, n) for name in mains for n in (1, steps)]
     with ThreadPoolExecutor(max_workers=2) as pool:  # valgrind runs one core per process
         counts = dict(zip(jobs, pool.map(lambda job: _callgrind_instructions(mains[job[0]], job[1]), jobs)))

@@ -124,6 +124,12 @@ def build_name(man: dict[str, Any]) -> str:
     return name
 
 
+def main_program(build_dir: str | Path) -> Path:
+    """The build's standalone closed loop, main_NAME (the problem's plant from x_init)."""
+    build_dir = Path(build_dir)
+    return _files(build_dir, build_name(read_manifest(build_dir)))["main"]
+
+
 def _files(build_dir: Path, name: str) -> dict[str, Path]:
     """The files of a build the binding wraps (the runtime archive only in builds that have one)."""
     return {"library": build_dir / f"lib{name}.a", "runtime": build_dir / "libnhmpc_runtime.a",

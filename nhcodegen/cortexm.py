@@ -282,17 +282,16 @@ def cross_section(native_dir: Path, cross_dir: Path) -> dict[str, Any]:
     """The firmware image of a cortex-m7 build under qemu, twice, beside the native build's
     main_NAME over the same steps: J, feasibility, instruction counts per solve (and whether two
     runs counted alike), code and data sizes."""
-    import json
-
+    from .bind import build_name, main_program, read_manifest
     from .targets import code_size
 
-    man = json.loads((Path(cross_dir) / "manifest.json").read_text())
-    name = man.get("name", "nhmpc")
-    image = Path(cross_dir) / f"main_{name}"
+    man = read_manifest(Path(cross_dir))
+    name = build_name(man)
+    image = main_program(cross_dir)
     runs = [parse(run(image)) for _ in range(2)]
     emulated = runs[0]
     steps = configured_steps(Path(cross_dir))  # the native loop runs as many steps as the firmware's
-    native = parse(run_host(Path(native_dir) / f"main_{name}", [str(steps)]))["summary"]
+    native = parse(run_host(main_program(native_dir), [str(steps)]))["summary"]
     cost_n, cost_e = float(native["cost"]), float(emulated["summary"]["cost"])
     lib, runtime = Path(cross_dir) / f"lib{name}.a", Path(cross_dir) / "libnhmpc_runtime.a"
     return {

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import machine
-from .bind import CController
+from .bind import CController, main_program
 from .errors import NhError
 from .files import check_new_file, write_text_atomic
 from .limits import check as check_size
@@ -33,11 +33,6 @@ def code_size(binary: Path) -> dict[str, int]:
     from . import targets  # picks the size tool of the binary's architecture
 
     return targets.code_size(binary)
-
-
-def _program(build_dir: Path) -> Path:
-    """The build's standalone closed loop, main_NAME."""
-    return Path(build_dir) / f"main_{_name(build_dir)}"
 
 
 def _name(build_dir: Path) -> str:
@@ -53,7 +48,7 @@ def memory_of_solves(build_dir: Path, steps: int = 20) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "massif.out"
         proc = subprocess.run(["valgrind", "--tool=massif", "--stacks=yes", f"--massif-out-file={out}",
-                               str(_program(build_dir)), str(steps)], capture_output=True, text=True, timeout=900)
+                               str(main_program(build_dir)), str(steps)], capture_output=True, text=True, timeout=900)
         if proc.returncode not in (0, 1) or not out.is_file():
             return {"available": False, "reason": "massif run failed"}
         heap = stack = total = 0
@@ -74,7 +69,7 @@ def cross_section(native_dir: Path, cross_dir: Path, steps: int) -> dict[str, An
     """Run a cross build's main_NAME under qemu beside the native one: same closed loop?"""
     from . import targets
 
-    native = _summary_lines(subprocess.run([str(_program(native_dir)), str(steps)], capture_output=True, text=True).stdout)
+    native = _summary_lines(subprocess.run([str(main_program(native_dir)), str(steps)], capture_output=True, text=True).stdout)
     name = _name(cross_dir)
     t0 = time.perf_counter()
     emulated = _summary_lines(targets.run_under_qemu(cross_dir, [str(steps)], program=f"main_{name}"))
@@ -163,7 +158,7 @@ def report(build_dir: str | Path, out_dir: str | Path | None = None, steps: int 
                        "equal_fraction": float(np.mean(ls.c_iter == ls.py_iter))},
         "deadline": {"ts_ms": ts_ms, "margin_at_max_ms": ts_ms - float(c_ms.max()), "margin_at_p99_ms": ts_ms - float(np.percentile(c_ms, 99)),
                      "steps_over_ts": int((c_ms > ts_ms).sum()), "steps_over_quarter_ts": int((c_ms > ts_ms / 4).sum())},
-        "sizes": {"libnhmpc_a_bytes": lib.stat().st_size, "main_nhmpc": code_size(_program(build_dir)),
+        "sizes": {"libnhmpc_a_bytes": lib.stat().st_size, "main_nhmpc": code_size(main_program(build_dir)),
                   "runtime_a_bytes": runtime.stat().st_size if runtime.is_file() else 0},
         "memory": memory_of_solves(build_dir),
         "machine": machine.describe(), "c_flags": man.get("c_flags"), "cxx_flags": man.get("cxx_flags"),
