@@ -18,6 +18,11 @@
 #include <ctime>
 #include <mutex>
 #include <new>
+#include <stdexcept>
+#include <string>
+#include <cctype>
+#include <cstdint>
+#include <iterator>
 #include <vector>
 #include <algorithm>
 
@@ -165,13 +170,100 @@ private:
 
 }  // namespace
 
-// true while this thread is inside an IPOPT run of an nhmpc solve (IPOPT's timers, below)
-static thread_local bool inside_nhmpc_solve = false;
+namespace {
 
-struct InsideSolve {
-    InsideSolve() { inside_nhmpc_solve = true; }
-    ~InsideSolve() { inside_nhmpc_solve = false; }
+// IPOPT 3.11 initialises every algorithm object again at each ReOptimizeTNLP, and each reads its
+// options again: some 180 lookups a solve, each of which lowercases copies of the name and
+// searches two maps (about 2 300 instructions). The answers change only when an option does, so
+// a handle remembers them: the lookups of IPOPT during the handle's solves (the overrides at the
+// end of this file) are answered from here, and every change the adapter makes to the handle's
+// options forgets that option.
+class OptionMemo {
+public:
+    enum Kind : unsigned char { kString, kEnum, kBool, kNumber, kInteger };
+    struct Answer {
+        bool found = false;  // what IPOPT's lookup returned: the option was set, not defaulted
+        std::string text;
+        Index integer = 0;  // integer and enum values
+        bool boolean = false;
+        Number number = 0.0;
+    };
+
+    const Answer *find(Kind kind, const std::string &tag, const std::string &prefix) const {
+        for (std::size_t slot = hash(kind, tag, prefix) & kMask;; slot = (slot + 1) & kMask) {
+            const int k = slots_[slot];
+            if (k < 0) return nullptr;
+            const Entry &e = entries_[static_cast<std::size_t>(k)];
+            if (e.kind == kind && e.tag == tag && e.prefix == prefix) return e.valid ? &e.answer : nullptr;
+        }
+    }
+
+    void store(Kind kind, const std::string &tag, const std::string &prefix, const Answer &answer) {
+        std::size_t slot = hash(kind, tag, prefix) & kMask;
+        for (;; slot = (slot + 1) & kMask) {
+            const int k = slots_[slot];
+            if (k < 0) break;
+            Entry &e = entries_[static_cast<std::size_t>(k)];
+            if (e.kind == kind && e.tag == tag && e.prefix == prefix) {
+                e.answer = answer;
+                e.valid = true;
+                return;
+            }
+        }
+        if (entries_.size() >= kCapacity) return;  // full: later lookups go to IPOPT
+        slots_[slot] = static_cast<int>(entries_.size());
+        entries_.push_back(Entry{kind, tag, prefix, lowercase_name(tag), true, answer});
+    }
+
+    // An option changed: forget its answers under every prefix (IPOPT's names are case-insensitive).
+    void forget(const std::string &name) {
+        const std::string changed = lowercase_name(name);
+        for (Entry &e : entries_)
+            if (e.name == changed) e.valid = false;
+    }
+
+    void clear() {
+        entries_.clear();
+        std::fill(std::begin(slots_), std::end(slots_), -1);
+    }
+
+    OptionMemo() { clear(); }
+
+private:
+    static constexpr std::size_t kSlots = 1024, kMask = kSlots - 1, kCapacity = kSlots / 2;
+    struct Entry {
+        Kind kind;
+        std::string tag, prefix;
+        std::string name;  // the option's name: lowercase, without a prefix
+        bool valid;
+        Answer answer;
+    };
+
+    static std::size_t hash(Kind kind, const std::string &tag, const std::string &prefix) {
+        std::uint64_t h = 1469598103934665603ull ^ kind;  // FNV-1a
+        for (const char c : tag) h = (h ^ static_cast<unsigned char>(c)) * 1099511628211ull;
+        h = (h ^ 0xffu) * 1099511628211ull;
+        for (const char c : prefix) h = (h ^ static_cast<unsigned char>(c)) * 1099511628211ull;
+        return static_cast<std::size_t>(h ^ (h >> 29));
+    }
+
+    static std::string lowercase_name(const std::string &tag) {
+        std::string name = tag.substr(tag.rfind('.') == std::string::npos ? 0 : tag.rfind('.') + 1);
+        for (char &c : name) c = static_cast<char>(std::tolower(static_cast<unsigned char>(c)));
+        return name;
+    }
+
+    std::vector<Entry> entries_;
+    int slots_[kSlots];
 };
+
+}  // namespace
+
+// true while this thread is inside an IPOPT run of an nhmpc solve (IPOPT's timers, below); the
+// running handle's options and their memo
+static thread_local bool inside_nhmpc_solve = false;
+static thread_local const Ipopt::OptionsList *solving_options = nullptr;
+static thread_local OptionMemo *solving_memo = nullptr;
 
 // Debian's MUMPS (sequential build, still selectable) keeps global state and is not
 // thread-safe, and the KKT solver's pivot-order hint (nhmpc_kkt_set_order) is process-wide:
@@ -192,7 +284,21 @@ struct nhmpc_ipopt {
     // the same NLP without its last rows (the tail bounds), solved first when lazy (see nhmpc.h)
     nhmpc_ipopt *relaxed = nullptr;
     bool lazy = false, rows_needed = false;
+    OptionMemo memo;  // IPOPT's option lookups during this handle's solves
     ~nhmpc_ipopt() { delete relaxed; }
+};
+
+struct InsideSolve {
+    explicit InsideSolve(nhmpc_ipopt *s) {
+        inside_nhmpc_solve = true;
+        solving_options = Ipopt::GetRawPtr(s->app->Options());
+        solving_memo = &s->memo;
+    }
+    ~InsideSolve() {
+        inside_nhmpc_solve = false;
+        solving_options = nullptr;
+        solving_memo = nullptr;
+    }
 };
 
 namespace {
@@ -209,28 +315,49 @@ bool announce_kkt_classes(const nhmpc_nlp &nlp) {
     return nlp.kkt_order != nullptr && nlp.kkt_dim == n_x + 2 * (nlp.m - n_c) + n_c;
 }
 
+// Every change to a handle's IPOPT options goes through these, so that its memo forgets the option.
+bool set_option(nhmpc_ipopt *s, const char *name, const char *value) {
+    s->memo.forget(name);
+    return s->app->Options()->SetStringValue(name, value);
+}
+
+bool set_option(nhmpc_ipopt *s, const char *name, double value) {
+    s->memo.forget(name);
+    return s->app->Options()->SetNumericValue(name, value);
+}
+
+bool set_option(nhmpc_ipopt *s, const char *name, int value) {
+    s->memo.forget(name);
+    return s->app->Options()->SetIntegerValue(name, value);
+}
+
+// IPOPT's Initialize may read an options file: the memo starts again
+bool initialize(nhmpc_ipopt *s) {
+    s->memo.clear();
+    return s->app->Initialize("") == Ipopt::Solve_Succeeded;
+}
+
 // The next solve analyses the NLP's structure again, as the first one did: after a new linear
 // solver, and after a reset (ReOptimizeTNLP keeps what IPOPT derived at the first solve, the NLP
 // scaling among it).
 void forget_structure(nhmpc_ipopt *s) {
     if (s->solved_once) {
-        s->app->Options()->SetStringValue("warm_start_same_structure", "no");
+        set_option(s, "warm_start_same_structure", "no");
         s->solved_once = false;
     }
 }
 
 bool select_kkt_solver(nhmpc_ipopt *s, bool own) {
-    Ipopt::SmartPtr<Ipopt::OptionsList> o = s->app->Options();
 #ifdef NHMPC_HAVE_KKT_SOLVER
     if (own) {  // LSL_setMA27 is called under the solve lock, before the first solve
-        if (!(o->SetStringValue("linear_solver", "ma27") && o->SetStringValue("linear_system_scaling", "none") &&
-              o->SetNumericValue("ma27_la_init_factor", 1.0) && o->SetNumericValue("ma27_liw_init_factor", 1.0)))
+        if (!(set_option(s, "linear_solver", "ma27") && set_option(s, "linear_system_scaling", "none") &&
+              set_option(s, "ma27_la_init_factor", 1.0) && set_option(s, "ma27_liw_init_factor", 1.0)))
             return false;
     }
 #else
     if (own) return false;
 #endif
-    if (!own && !(o->SetStringValue("linear_solver", "mumps") && o->SetStringValue("linear_system_scaling", "none")))
+    if (!own && !(set_option(s, "linear_solver", "mumps") && set_option(s, "linear_system_scaling", "none")))
         return false;
     forget_structure(s);
     s->own_kkt_solver = own;
@@ -251,9 +378,9 @@ nhmpc_ipopt *nhmpc_ipopt_create(const nhmpc_nlp *nlp, void *user) {
         s->nlp = *nlp;
         s->user = user;
         // silent by default: the console journal takes print_level when Initialize runs
-        s->app->Options()->SetIntegerValue("print_level", 0);
-        s->app->Options()->SetStringValue("sb", "yes");
-        if (s->app->Initialize("") != Ipopt::Solve_Succeeded) {
+        set_option(s, "print_level", 0);
+        set_option(s, "sb", "yes");
+        if (!initialize(s)) {
             delete s;
             return nullptr;
         }
@@ -278,10 +405,10 @@ int nhmpc_ipopt_set_int(nhmpc_ipopt *s, const char *name, int value) {
     if (s == nullptr || name == nullptr) return 0;
     if (s->relaxed != nullptr && !nhmpc_ipopt_set_int(s->relaxed, name, value)) return 0;
     try {
-        if (!s->app->Options()->SetIntegerValue(name, value)) return 0;
+        if (!set_option(s, name, value)) return 0;
         if (std::strcmp(name, "max_iter") == 0) s->max_iter = value;
         // the console journal reads print_level only in Initialize
-        if (std::strcmp(name, "print_level") == 0) return s->app->Initialize("") == Ipopt::Solve_Succeeded ? 1 : 0;
+        if (std::strcmp(name, "print_level") == 0) return initialize(s) ? 1 : 0;
         return 1;
     } catch (...) {
         return 0;
@@ -292,7 +419,7 @@ int nhmpc_ipopt_set_num(nhmpc_ipopt *s, const char *name, double value) {
     if (s == nullptr || name == nullptr) return 0;
     if (s->relaxed != nullptr && !nhmpc_ipopt_set_num(s->relaxed, name, value)) return 0;
     try {
-        if (!s->app->Options()->SetNumericValue(name, value)) return 0;
+        if (!set_option(s, name, value)) return 0;
         if (std::strcmp(name, "mu_init") == 0) s->cold_mu = value;
         return 1;
     } catch (...) {
@@ -328,7 +455,7 @@ int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
     if (s == nullptr || name == nullptr || value == nullptr) return 0;
     if (s->relaxed != nullptr && !nhmpc_ipopt_set_str(s->relaxed, name, value)) return 0;
     try {
-        return s->app->Options()->SetStringValue(name, value) ? 1 : 0;
+        return set_option(s, name, value) ? 1 : 0;
     } catch (...) {
         return 0;
     }
@@ -341,7 +468,7 @@ namespace {
 // IPOPT's max_iter for the next solve only (nhmpc_ipopt::max_iter keeps the user's value)
 bool set_iteration_cap(nhmpc_ipopt *s, int cap) {
     try {
-        return s->app->Options()->SetIntegerValue("max_iter", cap);
+        return set_option(s, "max_iter", cap);
     } catch (...) {
         return false;
     }
@@ -363,9 +490,9 @@ int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z
     Ipopt::ApplicationReturnStatus status;
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
-        const InsideSolve inside;
-        s->app->Options()->SetStringValue("warm_start_init_point", warm_duals ? "yes" : "no");
-        s->app->Options()->SetNumericValue("mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
+        const InsideSolve inside(s);
+        set_option(s, "warm_start_init_point", warm_duals ? "yes" : "no");
+        set_option(s, "mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
         if (!s->solved_once) {
             // the generated pivot order must fit IPOPT's augmented system, else MUMPS
             if (s->own_kkt_solver && !announce_kkt_classes(s->nlp)) select_kkt_solver(s, false);
@@ -374,7 +501,7 @@ int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z
 #endif
             status = s->app->OptimizeTNLP(s->tnlp);
             // the sparsity never changes: later solves keep IPOPT's structures and the KKT analysis
-            s->solved_once = s->app->Options()->SetStringValue("warm_start_same_structure", "yes");
+            s->solved_once = set_option(s, "warm_start_same_structure", "yes");
         } else {
             status = s->app->ReOptimizeTNLP(s->tnlp);
         }
@@ -497,6 +624,21 @@ double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0
 
 }  // extern "C"
 
+namespace {
+
+// IPOPT's own definition of a function the adapter supplies in its place, looked up once
+// (nullptr if there is none to forward to). Member functions take `this` as their first
+// argument, as the Itanium C++ ABI passes it.
+template <class Function>
+Function ipopt_own(const char *symbol) {
+    void *found = dlsym(RTLD_NEXT, symbol);
+    Function own = nullptr;
+    if (found != nullptr) std::memcpy(&own, &found, sizeof own);  // object to function pointer, as POSIX allows
+    return own;
+}
+
+}  // namespace
+
 #ifndef NHMPC_KEEP_IPOPT_TIMERS
 // IPOPT 3.11 reads the process's CPU and system time (a getrusage system call each) at the
 // start and end of every timed task, some twenty times an iteration, for its timing
@@ -507,28 +649,73 @@ double nhmpc_ipopt_callback_time(const nhmpc_ipopt *s) { return s == nullptr ? 0
 // IPOPT for its own problems, they forward to IPOPT's, so its max_cpu_time still acts. Weak:
 // a program that links IPOPT statically keeps IPOPT's definitions. -DNHMPC_KEEP_IPOPT_TIMERS
 // leaves them out.
+namespace Ipopt {
+__attribute__((weak)) Number CpuTime() {
+    static const auto own = ipopt_own<Number (*)()>("_ZN5Ipopt7CpuTimeEv");
+    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+}
+__attribute__((weak)) Number SysTime() {
+    static const auto own = ipopt_own<Number (*)()>("_ZN5Ipopt7SysTimeEv");
+    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+}
+}  // namespace Ipopt
+#endif
+
+#if !defined(NHMPC_KEEP_IPOPT_OPTION_LOOKUPS) && defined(_GLIBCXX_USE_CXX11_ABI) && _GLIBCXX_USE_CXX11_ABI
+// IPOPT's option lookups, answered from the running handle's memo (OptionMemo, above) when they
+// read its options during its solve, and by IPOPT itself for any other options list or outside
+// a solve. The lookups are virtual functions; IPOPT's vtables bind them by name, so a program
+// that links this adapter supplies them in IPOPT's place, as it does the timers. Weak: a
+// program that links IPOPT statically keeps IPOPT's definitions.
+// -DNHMPC_KEEP_IPOPT_OPTION_LOOKUPS leaves them out.
 namespace {
 
-using TimeFunction = Ipopt::Number (*)();
+template <class Value>
+using Lookup = bool (*)(const Ipopt::OptionsList *, const std::string &, Value &, const std::string &);
 
-// IPOPT's own definition of a timer, looked up once (nullptr if there is none to forward to)
-TimeFunction ipopt_own(const char *symbol) {
-    void *found = dlsym(RTLD_NEXT, symbol);
-    TimeFunction own = nullptr;
-    if (found != nullptr) std::memcpy(&own, &found, sizeof own);  // object to function pointer, as POSIX allows
-    return own;
+template <class Value>
+bool remembered(const Ipopt::OptionsList *options, Lookup<Value> ipopt, OptionMemo::Kind kind,
+                Value OptionMemo::Answer::*field, const std::string &tag, Value &value, const std::string &prefix) {
+    if (ipopt == nullptr) throw std::runtime_error("nhmpc: IPOPT's option lookup is not in the process");
+    OptionMemo *memo = options == solving_options ? solving_memo : nullptr;
+    if (memo == nullptr) return ipopt(options, tag, value, prefix);
+    if (const OptionMemo::Answer *known = memo->find(kind, tag, prefix)) {
+        value = known->*field;
+        return known->found;
+    }
+    OptionMemo::Answer answer;
+    answer.found = ipopt(options, tag, answer.*field, prefix);  // IPOPT's default when not set
+    memo->store(kind, tag, prefix, answer);
+    value = answer.*field;
+    return answer.found;
 }
+
+#define NHMPC_IPOPT_LOOKUP(symbol) "_ZNK5Ipopt11OptionsList" symbol "ERKNSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEE"
 
 }  // namespace
 
 namespace Ipopt {
-__attribute__((weak)) Number CpuTime() {
-    static const TimeFunction own = ipopt_own("_ZN5Ipopt7CpuTimeEv");
-    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+__attribute__((weak)) bool OptionsList::GetStringValue(const std::string &tag, std::string &value,
+                                                       const std::string &prefix) const {
+    static const auto ipopt = ipopt_own<Lookup<std::string>>(NHMPC_IPOPT_LOOKUP("14GetStringValue") "RS6_S8_");
+    return remembered(this, ipopt, OptionMemo::kString, &OptionMemo::Answer::text, tag, value, prefix);
 }
-__attribute__((weak)) Number SysTime() {
-    static const TimeFunction own = ipopt_own("_ZN5Ipopt7SysTimeEv");
-    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+__attribute__((weak)) bool OptionsList::GetEnumValue(const std::string &tag, Index &value, const std::string &prefix) const {
+    static const auto ipopt = ipopt_own<Lookup<Index>>(NHMPC_IPOPT_LOOKUP("12GetEnumValue") "RiS8_");
+    return remembered(this, ipopt, OptionMemo::kEnum, &OptionMemo::Answer::integer, tag, value, prefix);
+}
+__attribute__((weak)) bool OptionsList::GetBoolValue(const std::string &tag, bool &value, const std::string &prefix) const {
+    static const auto ipopt = ipopt_own<Lookup<bool>>(NHMPC_IPOPT_LOOKUP("12GetBoolValue") "RbS8_");
+    return remembered(this, ipopt, OptionMemo::kBool, &OptionMemo::Answer::boolean, tag, value, prefix);
+}
+__attribute__((weak)) bool OptionsList::GetNumericValue(const std::string &tag, Number &value, const std::string &prefix) const {
+    static const auto ipopt = ipopt_own<Lookup<Number>>(NHMPC_IPOPT_LOOKUP("15GetNumericValue") "RdS8_");
+    return remembered(this, ipopt, OptionMemo::kNumber, &OptionMemo::Answer::number, tag, value, prefix);
+}
+__attribute__((weak)) bool OptionsList::GetIntegerValue(const std::string &tag, Index &value, const std::string &prefix) const {
+    static const auto ipopt = ipopt_own<Lookup<Index>>(NHMPC_IPOPT_LOOKUP("15GetIntegerValue") "RiS8_");
+    return remembered(this, ipopt, OptionMemo::kInteger, &OptionMemo::Answer::integer, tag, value, prefix);
 }
 }  // namespace Ipopt
+#undef NHMPC_IPOPT_LOOKUP
 #endif

@@ -308,3 +308,55 @@ def test_reset_leaves_nothing_of_the_run_before(nh_build, pendulum):
     from conftest import assert_reset_is_a_new_handle
 
     assert_reset_is_a_new_handle(nh_build, pendulum)
+
+
+def test_options_changed_between_solves_act_on_the_next_solve(nh_build, pendulum):
+    """The adapter remembers IPOPT's option lookups across solves: an option changed after solves
+    must act on the next one, as on a new handle given the option before its first solve."""
+    from nhcodegen.simulate import run_closed_loop
+
+    changed = {"tol": 1e-5, "warm_start_bound_push": 1e-4, "mu_init": 0.02}
+    with CController(nh_build) as fresh:
+        for name, value in changed.items():
+            assert fresh.set_option(name, value) == 0
+        alone = run_closed_loop(pendulum, fresh, steps=40)
+    with CController(nh_build) as used:
+        default = run_closed_loop(pendulum, used, steps=40)
+        for name, value in changed.items():
+            assert used.set_option(name, value) == 0
+        again = run_closed_loop(pendulum, used, steps=40)
+        assert used.set_option("max_iter", 2) == 0
+        used.reset()
+        _, cut = used(pendulum.x_init)
+        assert cut.status == "max_iter" and cut.iterations == 2
+        assert used.set_option("max_iter", 100) == 0
+        _, whole = used(pendulum.x_init)
+        assert whole.success and whole.iterations > 2
+    assert alone.iterations.sum() > 0 and not np.array_equal(alone.iterations, default.iterations)
+    np.testing.assert_array_equal(again.states, alone.states)
+    np.testing.assert_array_equal(again.iterations, alone.iterations)
+
+
+def test_remembered_option_lookups_change_no_iterate(nh_build, tmp_path):
+    """The same closed loop, bit for bit, with IPOPT's option lookups answered by IPOPT itself
+    (the adapter compiled with -DNHMPC_KEEP_IPOPT_OPTION_LOOKUPS) and from the handle's memo."""
+    include = subprocess.run(["pkg-config", "--cflags", "ipopt"], capture_output=True, text=True, check=True).stdout.split()
+    objects = []
+    for source, compiler, flags in (("nhmpc_ipopt.cpp", "g++", ["-std=c++11", "-DNHMPC_KEEP_IPOPT_OPTION_LOOKUPS"]),
+                                    ("nhmpc_runtime.c", "gcc", ["-std=c99"]), ("nhmpc_kkt.c", "gcc", ["-std=c99"])):
+        obj = tmp_path / (source + ".o")
+        subprocess.run([compiler, *flags, "-O2", "-c", *include, "-I", str(nh_build), str(nh_build / source), "-o", str(obj)],
+                       check=True)
+        objects.append(str(obj))
+    exe = tmp_path / "main_ipopt_lookups"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-I", str(nh_build), str(nh_build / "main_nhmpc.c"), str(nh_build / "libnhmpc.a"),
+                    *objects, "-lipopt", "-lstdc++", "-lm", "-ldl", "-o", str(exe)], check=True)
+
+    def loop(program):
+        out = subprocess.run([str(program), "120"], capture_output=True, text=True, check=True, timeout=300).stdout
+        rows = [line.split(",") for line in out.splitlines() if line and line[0].isdigit()]
+        return [row[:3] + row[4:] for row in rows]  # all but the solve time
+
+    ipopt, remembered = loop(exe), loop(nh_build / "main_nhmpc")
+    assert len(ipopt) == 120 and sum(int(row[2]) for row in ipopt) > 120
+    assert remembered == ipopt

@@ -75,12 +75,19 @@ def test_named_build_loads_in_python_and_verifies(named_build, short_build):
     assert proc.returncode == 0, proc.stdout[-800:] + proc.stderr
 
 
-def test_ipopt_reads_its_cpu_time_from_the_controller(named_build):
-    """IPOPT 3.11's timers (a getrusage pair per timed task) are replaced by the adapter's: the
-    dynamic linker binds IPOPT's calls to the program's definitions, not IPOPT's own."""
+IPOPT_LOOKUPS = tuple(f"_ZNK5Ipopt11OptionsList{name}ERKNSt7__cxx1112basic_stringIcSt11char_traitsIcESaIcEEE{args}"
+                      for name, args in (("14GetStringValue", "RS6_S8_"), ("12GetEnumValue", "RiS8_"),
+                                         ("12GetBoolValue", "RbS8_"), ("15GetNumericValue", "RdS8_"),
+                                         ("15GetIntegerValue", "RiS8_")))
+
+
+def test_ipopt_reads_its_cpu_time_and_options_from_the_controller(named_build):
+    """IPOPT 3.11's timers (a getrusage pair per timed task) and its option lookups (some 180 a
+    solve, answered from the handle's memo) are the adapter's: the dynamic linker binds IPOPT's
+    calls and vtables to the program's definitions, not IPOPT's own."""
     env = {**os.environ, "LD_DEBUG": "bindings"}
     proc = subprocess.run([str(named_build / "main_swing"), "2"], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr[-400:]
-    for symbol in ("_ZN5Ipopt7CpuTimeEv", "_ZN5Ipopt7SysTimeEv"):
+    for symbol in ("_ZN5Ipopt7CpuTimeEv", "_ZN5Ipopt7SysTimeEv", *IPOPT_LOOKUPS):
         bound = [line for line in proc.stderr.splitlines() if f"`{symbol}'" in line and "libipopt" in line.split(" to ")[0]]
         assert bound and all("main_swing" in line.split(" to ")[1] for line in bound), (symbol, bound)
