@@ -474,6 +474,18 @@ bool set_iteration_cap(nhmpc_ipopt *s, int cap) {
     }
 }
 
+// The two options that depend on the start, set only where IPOPT would read another value than
+// at its last solve (a set costs a search of IPOPT's list, and IPOPT's lookup again).
+void set_start_options(nhmpc_ipopt *s, bool warm_duals) {
+    static const std::string warm_start = "warm_start_init_point", mu_init = "mu_init", no_prefix;
+    const double mu = warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu;
+    const OptionMemo::Answer *read = s->memo.find(OptionMemo::kBool, warm_start, no_prefix);
+    if (read == nullptr || !read->found || read->boolean != warm_duals)
+        set_option(s, warm_start.c_str(), warm_duals ? "yes" : "no");
+    read = s->memo.find(OptionMemo::kNumber, mu_init, no_prefix);
+    if (read == nullptr || !read->found || read->number != mu) set_option(s, mu_init.c_str(), mu);
+}
+
 int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z_u, int warm_duals, double *objective,
                int *iterations, nhmpc_time_checks *checks) {
     *objective = NAN;
@@ -491,8 +503,7 @@ int solve_once(nhmpc_ipopt *s, double *x, double *mult_g, double *z_l, double *z
     try {
         std::lock_guard<std::mutex> guard(solve_lock);
         const InsideSolve inside(s);
-        set_option(s, "warm_start_init_point", warm_duals ? "yes" : "no");
-        set_option(s, "mu_init", warm_duals && s->warm_mu > 0.0 ? s->warm_mu : s->cold_mu);
+        set_start_options(s, warm_duals != 0);
         if (!s->solved_once) {
             // the generated pivot order must fit IPOPT's augmented system, else MUMPS
             if (s->own_kkt_solver && !announce_kkt_classes(s->nlp)) select_kkt_solver(s, false);

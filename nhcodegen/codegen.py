@@ -190,8 +190,7 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
         fns[f"{name}_nlp_hess_gn"] = _named(ocp.gauss_newton_hessian(), f"{name}_nlp_hess_gn")
     step = ocp.problem.step_function()
     fns[f"{name}_step"] = _named(step, f"{name}_step")
-    if ocp.tail_function is not None and solver == options.SOLVER_IPOPT:  # the SQP controllers: the MLP kernel's y
-        fns[f"{name}_tail_states"] = _named(ocp.tail_function, f"{name}_tail_states")
+    # (the plan's network tail is the MLP kernel's y at its x_M, in every controller)
     return fns
 
 

@@ -360,3 +360,22 @@ def test_remembered_option_lookups_change_no_iterate(nh_build, tmp_path):
     ipopt, remembered = loop(exe), loop(nh_build / "main_nhmpc")
     assert len(ipopt) == 120 and sum(int(row[2]) for row in ipopt) > 120
     assert remembered == ipopt
+
+
+@pytest.mark.parametrize("lazy", [True, False])
+def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, pendulum, lazy):
+    """get_trajectory's tail is the network at the plan's x_M (the MLP kernel's last evaluation,
+    or a new one), with the lazy tail rows (the relaxed solve's point) and with the rows."""
+    from nhcodegen.network import load_network
+
+    net = load_network(nh_build / "network.npz")
+    with CController(nh_build) as c:
+        assert c.set_lazy_tail_rows(lazy) == 0
+        M = c.api.const("M")
+        x = np.asarray(pendulum.x_init, dtype=float)
+        for _ in range(30):
+            u, info = c(x)
+            assert info.success
+            xs, _ = c.predicted()
+            np.testing.assert_allclose(xs[M + 1:].ravel(), net(xs[M]), rtol=1e-12, atol=1e-12)
+            x = np.asarray(pendulum.step_function()(x, u)).ravel()

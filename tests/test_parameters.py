@@ -236,6 +236,16 @@ def test_c_set_parameters_validated_and_mid_run_change_equals_python(quad_nh):
             c.set_parameters([1.0, 0.39])
         assert c.set_parameters_status([1.5, 0.6]) == 0
         np.testing.assert_array_equal(c.parameters(), [1.5, 0.6])
+        # the plan's tail is the network at (x_M, the parameters in force)
+        x = np.asarray(quad.x_init, dtype=float)
+        for k in range(6):
+            if k == 3:
+                assert c.set_parameters_status([1.2, 0.45]) == 0
+            u, info = c(x)
+            assert info.success
+            xs, _ = c.predicted()
+            np.testing.assert_allclose(xs[7:].ravel(), net(np.concatenate([xs[6], c.parameters()])), rtol=1e-12, atol=1e-12)
+            x = xs[1]
     r = verify(work / "nh", steps=40, param="z_ref=1.4@0.5,mass=0.58@1")
     assert [e["name"] for e in r["parameter_schedule"]] == ["z_ref", "mass"]
     assert r["passed"], r["failed_checks"]
