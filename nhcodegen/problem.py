@@ -363,7 +363,9 @@ class Problem:
             k3 = f(xk + h / 2 * k2)
             k4 = f(xk + h * k3)
             xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("step", [x, u, *extra], [xk], ["x", "u", "p"][:2 + len(extra)], ["x_next"])
+        # common subexpressions once: a model that writes sin(theta) four times in its equations
+        # (the pendulum) evaluates it once per RK4 stage, with the same values
+        return ca.Function("step", [x, u, *extra], [xk], ["x", "u", "p"][:2 + len(extra)], ["x_next"], {"cse": True})
 
     def plant(self):
         """The numeric discrete step ``plant(x, u, p=None) -> x_next`` (p: the parameters, nominal if None)."""

@@ -112,7 +112,7 @@ def test_every_generated_function_matches_casadi(nh_ocp, nh_sources, tmp_path):
     lib = ctypes.CDLL(str(so))
     fns = codegen.generated_functions(nh_ocp)
     assert set(fns) == {"nhmpc_nlp_f", "nhmpc_nlp_g", "nhmpc_nlp_grad_f", "nhmpc_nlp_jac_g", "nhmpc_nlp_hess_l",
-                        "nhmpc_step", "nhmpc_tail_states", "nhmpc_tail_adjoint", "nhmpc_relaxed_nlp_g",
+                        "nhmpc_step", "nhmpc_tail_adjoint", "nhmpc_relaxed_nlp_g",
                         "nhmpc_relaxed_nlp_jac_g", "nhmpc_relaxed_nlp_hess_l", "nhmpc_relaxed_tail_adjoint"}
     rng = np.random.default_rng(42)
     for name, fn in fns.items():

@@ -4,6 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from conftest import REPO
 from nhcodegen.errors import ProblemError
 from nhcodegen.problem import Problem, load_problem
 from nhcodegen.problems.pendulum import problem as pendulum_problem
@@ -34,6 +35,37 @@ def test_pendulum_step_matches_independent_numpy_rk4(pendulum):
         x = rng.uniform(pendulum.x_lb / 2, pendulum.x_ub / 2)
         F = rng.uniform(-80, 80)
         np.testing.assert_allclose(np.asarray(step(x, F)).ravel(), numpy_rk4(x, F), rtol=1e-12, atol=1e-12)
+
+
+def _count_ops(fn: ca.Function, op: int) -> int:
+    return sum(fn.instruction_id(k) == op for k in range(fn.n_instructions()))
+
+
+@pytest.mark.parametrize("model", ["pendulum", "quadrotor"])
+def test_step_evaluates_each_shared_term_once(pendulum, model):
+    """The pendulum's equations write sin(theta) and cos(theta) four times each; the step
+    evaluates each once per RK4 stage (16 in a step of 4 substeps, not 64), with the same values,
+    bit for bit, as the equations written out. The same on the quadrotor (once each already)."""
+    problem = pendulum if model == "pendulum" else load_problem(str(REPO / "examples/models/planar_quadrotor.py"))
+    step = problem.step_function()
+    evaluations = 4 * problem.substeps
+    assert _count_ops(step, ca.OP_SIN) == evaluations and _count_ops(step, ca.OP_COS) == evaluations
+    x, u = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
+    h, xk = problem.ts / problem.substeps, x
+    for _ in range(problem.substeps):  # the RK4 of Problem.step_function, every term as written
+        k1 = problem.dynamics(xk, u)
+        k2 = problem.dynamics(xk + h / 2 * k1, u)
+        k3 = problem.dynamics(xk + h / 2 * k2, u)
+        k4 = problem.dynamics(xk + h * k3, u)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    written = ca.Function("written", [x, u], [xk])
+    if model == "pendulum":
+        assert _count_ops(written, ca.OP_SIN) == 4 * evaluations
+    rng = np.random.default_rng(5)
+    print("seed 5")
+    for _ in range(20):
+        xv, uv = rng.uniform(problem.x_lb / 2, problem.x_ub / 2), rng.uniform(problem.u_lb, problem.u_ub)
+        np.testing.assert_array_equal(np.asarray(step(xv, uv)), np.asarray(written(xv, uv)))
 
 
 def test_pendulum_defaults(pendulum):
