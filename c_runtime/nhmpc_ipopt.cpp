@@ -211,8 +211,8 @@ public:
             }
         }
         if (entries_.size() >= kCapacity) return;  // full: later lookups go to IPOPT
-        slots_[slot] = static_cast<int>(entries_.size());
-        entries_.push_back(Entry{kind, tag, prefix, lowercase_name(tag), true, answer});
+        entries_.push_back(Entry{kind, tag, prefix, lowercase_name(tag), true, answer});  // may throw: before the slot
+        slots_[slot] = static_cast<int>(entries_.size() - 1);
     }
 
     // An option changed: forget its answers under every prefix (IPOPT's names are case-insensitive).
@@ -563,8 +563,12 @@ int nhmpc_ipopt_set_lazy(nhmpc_ipopt *s, int on) {
 int nhmpc_ipopt_forget(nhmpc_ipopt *s) {
     if (s == nullptr) return 0;
     s->rows_needed = false;
-    forget_structure(s);
-    if (s->relaxed != nullptr) nhmpc_ipopt_forget(s->relaxed);
+    try {
+        forget_structure(s);
+    } catch (...) {
+        return 0;
+    }
+    if (s->relaxed != nullptr) return nhmpc_ipopt_forget(s->relaxed);
     return 1;
 }
 

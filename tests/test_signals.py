@@ -18,11 +18,20 @@ from conftest import NHCODEGEN
 WAIT = 120  # bound of every wait for a marker (s); the markers come within seconds
 
 
+def _interruptible():
+    """In the child before exec: SIGINT at its default, as for a command run at a terminal. A
+    suite started in the background of a non-interactive shell inherits SIGINT ignored, and a
+    process that starts with SIGINT ignored keeps ignoring it (Python too), so the tests' Ctrl-C
+    would not reach the command."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(args, tmp_path):
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "TMPDIR": str(tmp_path / "tmp")}
     (tmp_path / "tmp").mkdir(exist_ok=True)
     err = open(tmp_path / "stderr", "w")
-    proc = subprocess.Popen([*NHCODEGEN, *map(str, args)], stdout=subprocess.DEVNULL, stderr=err, env=env)
+    proc = subprocess.Popen([*NHCODEGEN, *map(str, args)], stdout=subprocess.DEVNULL, stderr=err, env=env,
+                            preexec_fn=_interruptible)
     return proc, err
 
 
