@@ -7,6 +7,7 @@ the checks are on behaviour: the solve stops before the unlimited one would, not
 limit, and the CPU time it took exceeds the limit by at most a few of its own iterations.
 """
 
+import resource
 import time
 from pathlib import Path
 
@@ -72,6 +73,7 @@ def test_limit_applies_to_each_solve_not_to_the_handle_lifetime(nh_build, pendul
 
 
 TIME_CHECK_SEED = 20261215
+MAX_TIME_CHECK_SOLVES = 1500  # at most, on a machine so loaded that few solves keep the processor
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +89,9 @@ def quad_short_build(tmp_path_factory):
 def test_wall_limit_acts_at_the_first_check_past_it(which, request):
     """From random states in the box (many infeasible, some needing the restoration phase), every
     solve returns within L + 2 time-check gaps: the limit is enforced at each check, over both
-    runs of a lazy tail-bound solve. An identity of the solve's own clock, not a time budget."""
+    runs of a lazy tail-bound solve. An identity of the solve's own clock, not a time budget, for
+    the solves that kept the processor: one the scheduler switched out (another test's compiler on
+    the same cores) can lose a time slice after its last check, which no check inside it sees."""
     build = request.getfixturevalue(which)
     rng = np.random.default_rng(TIME_CHECK_SEED)
     print(f"seed {TIME_CHECK_SEED}")
@@ -97,17 +101,27 @@ def test_wall_limit_acts_at_the_first_check_past_it(which, request):
         _, first, cpu = _cpu_of_solve(c, p.x_init)
         limit = max(cpu, 1e-4) * 2  # about two warm solves: cold, infeasible starts hit it
         assert c.set_option("max_wall_time", limit) == 0
-        stopped = 0
-        for k in range(150):
+        stopped = held = held_cut = solves = 0
+        for k in range(MAX_TIME_CHECK_SOLVES):
+            if solves >= 150 and held >= 30 and held_cut > 0:  # a loaded machine: more solves until enough kept it
+                break
             if k % 25 == 0:
                 c.reset()
-            u, info = c(rng.uniform(p.x_lb, p.x_ub))
+            x = rng.uniform(p.x_lb, p.x_ub)
+            switches = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+            u, info = c(x)
+            solves += 1
+            kept_processor = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw == switches
             gap = c.time_check_gap()
             assert 0.0 < gap <= info.solve_time + 1e-12
-            assert info.solve_time <= limit + 2 * gap + 1e-9, (k, info, gap)
+            if kept_processor:
+                assert info.solve_time <= limit + 2 * gap + 1e-9, (k, info, gap)
+                held += 1
             assert np.isfinite(u).all()
             if info.status == "max_cpu_time":
                 stopped += 1
+                held_cut += kept_processor
                 assert info.solve_time > limit
-    print(f"{which}: limit {limit * 1e3:.3f} ms, {stopped} of 150 solves stopped by it")
-    assert stopped > 0  # the check above was exercised on solves the limit cut
+    print(f"{which}: limit {limit * 1e3:.3f} ms, {stopped} of {solves} solves stopped by it; the bound checked on the "
+          f"{held} that kept the processor ({held_cut} of them stopped by the limit)")
+    assert held_cut > 0 and held >= 30  # the bound was checked, on solves the limit cut among them
