@@ -259,11 +259,9 @@ private:
 
 }  // namespace
 
-// true while this thread is inside an IPOPT run of an nhmpc solve (IPOPT's timers, below); the
-// running handle's options and their memo
-static thread_local bool inside_nhmpc_solve = false;
-static thread_local const Ipopt::OptionsList *solving_options = nullptr;
-static thread_local OptionMemo *solving_memo = nullptr;
+// the handle whose IPOPT run this thread is inside (IPOPT's timers and option lookups, below)
+struct nhmpc_ipopt;
+static thread_local nhmpc_ipopt *solving = nullptr;
 
 // Debian's MUMPS (sequential build, still selectable) keeps global state and is not
 // thread-safe, and the KKT solver's pivot-order hint (nhmpc_kkt_set_order) is process-wide:
@@ -289,16 +287,8 @@ struct nhmpc_ipopt {
 };
 
 struct InsideSolve {
-    explicit InsideSolve(nhmpc_ipopt *s) {
-        inside_nhmpc_solve = true;
-        solving_options = Ipopt::GetRawPtr(s->app->Options());
-        solving_memo = &s->memo;
-    }
-    ~InsideSolve() {
-        inside_nhmpc_solve = false;
-        solving_options = nullptr;
-        solving_memo = nullptr;
-    }
+    explicit InsideSolve(nhmpc_ipopt *s) { solving = s; }
+    ~InsideSolve() { solving = nullptr; }
 };
 
 namespace {
@@ -667,11 +657,11 @@ Function ipopt_own(const char *symbol) {
 namespace Ipopt {
 __attribute__((weak)) Number CpuTime() {
     static const auto own = ipopt_own<Number (*)()>("_ZN5Ipopt7CpuTimeEv");
-    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+    return solving != nullptr || own == nullptr ? 0.0 : own();
 }
 __attribute__((weak)) Number SysTime() {
     static const auto own = ipopt_own<Number (*)()>("_ZN5Ipopt7SysTimeEv");
-    return inside_nhmpc_solve || own == nullptr ? 0.0 : own();
+    return solving != nullptr || own == nullptr ? 0.0 : own();
 }
 }  // namespace Ipopt
 #endif
@@ -692,7 +682,7 @@ template <class Value>
 bool remembered(const Ipopt::OptionsList *options, Lookup<Value> ipopt, OptionMemo::Kind kind,
                 Value OptionMemo::Answer::*field, const std::string &tag, Value &value, const std::string &prefix) {
     if (ipopt == nullptr) throw std::runtime_error("nhmpc: IPOPT's option lookup is not in the process");
-    OptionMemo *memo = options == solving_options ? solving_memo : nullptr;
+    OptionMemo *memo = solving != nullptr && options == Ipopt::GetRawPtr(solving->app->Options()) ? &solving->memo : nullptr;
     if (memo == nullptr) return ipopt(options, tag, value, prefix);
     if (const OptionMemo::Answer *known = memo->find(kind, tag, prefix)) {
         value = known->*field;
