@@ -34,6 +34,7 @@ from .ocp import OCP, OCPSpec
 from .errors import NhError
 from .problem import load_problem
 from .simulate import solve_time_stats
+from .variants import DEFAULT as DEFAULT_CONTROLLER
 
 PAPER_SAMPLES, PAPER_EPOCHS = 30000, 2500
 
@@ -145,7 +146,11 @@ def format_scaling(rows: list[dict[str, Any]], steps: int) -> list[str]:
 
 
 # the builds whose instructions `bench --instructions` counts, and the ratios it forms (baseline over nh)
-INSTRUCTION_PAIRS = (("c_baseline", "c_nh"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp"))
+# the default controller beside the paper's nh, when it is another variant (nh-soft: the same
+# problem with the tail bounds as a penalty, so its cost per solve is the figure a user gets)
+DEFAULT_KEY = None if DEFAULT_CONTROLLER == "nh" else "c_" + DEFAULT_CONTROLLER.replace("-", "_")
+INSTRUCTION_PAIRS = (("c_baseline", "c_nh"), ("c_baseline", DEFAULT_KEY), ("c_baseline_rti", "c_nh_rti"),
+                     ("c_baseline_sqp", "c_nh_sqp"))
 
 
 def _callgrind_instructions(main: Path, steps: int) -> int:
@@ -211,6 +216,10 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     nh_dir, base_dir = out_dir / f"{problem.name}_nh_{M}_{N - M}", out_dir / f"{problem.name}_baseline_{N}"
     build(nh_settings, nh_dir)
     build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
+    default_dirs = {}
+    if DEFAULT_KEY:
+        default_dirs[DEFAULT_KEY] = out_dir / f"{problem.name}_{DEFAULT_CONTROLLER}_{M}_{N - M}"
+        build(BuildSettings(DEFAULT_CONTROLLER, M, N - M, problem_ref, model), default_dirs[DEFAULT_KEY])
     # the pure-C SQP / RTI controllers of the same problems (nhcodegen/sqp.py)
     sqp_dirs = {f"{kind}_{solver}": out_dir / f"{problem.name}_{kind}_{solver}"
                 for kind in ("nh", "baseline") for solver in ("rti", "sqp")}
@@ -234,6 +243,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         # the tail-bound rows in every solve (lazy_tail_rows 0: before the lazy tail bounds)
         "c_nh_rows": (nh_dir, {"lazy_tail_rows": 0}),
         **{f"c_{key}": (d, {}) for key, d in sqp_dirs.items()},
+        **{key: (d, {}) for key, d in default_dirs.items()},
     }
     # Each comparison runs as its own interleaved pair: a pair shares the machine's noise, and
     # no third controller evicts the pair's code and data from the caches between its steps (in
@@ -242,6 +252,7 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     pairs = [("c_baseline", "c_nh"), ("python_baseline", "c_nh"), ("c_nh_mumps_primal", "c_nh"),  # the targets; before/after
              ("c_nh_primal", "c_nh"), ("c_nh_mumps", "c_nh"), ("c_baseline_primal", "c_nh_primal"),
              ("c_baseline_mumps", "c_baseline"), ("python_baseline_tol6", "c_nh_tol6"), ("c_nh_rows", "c_nh"),
+             *(pair for key in default_dirs for pair in (("c_baseline", key), (key, "c_nh"))),
              # the SQP / RTI controllers: against IPOPT, and RTI nh against RTI baseline
              ("c_nh", "c_nh_rti"), ("c_nh", "c_nh_sqp"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp")]
     controllers: dict[str, Any] = {}
@@ -274,7 +285,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     if instructions:
         say(f"instructions per warm solve (valgrind callgrind, {steps} steps)")
         result["instructions"] = instruction_counts(
-            {"c_nh": nh_dir, "c_baseline": base_dir, **{f"c_{key}": d for key, d in sqp_dirs.items()}}, steps)
+            {"c_nh": nh_dir, "c_baseline": base_dir, **default_dirs, **{f"c_{key}": d for key, d in sqp_dirs.items()}},
+            steps)
     if scaling:
         say(f"horizon scaling: N = {', '.join(map(str, sorted(scaling)))}")
         result["horizon_scaling"] = horizon_scaling(problem_ref, scaling, out_dir, steps)

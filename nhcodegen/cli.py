@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"nhcodegen {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    from .variants import CONTROLLERS, OPTIMISING
+    from .variants import CONTROLLERS, DEFAULT, OPTIMISING
 
     p = sub.add_parser("simulate", help="run a closed loop and report cost, feasibility and timing", formatter_class=fmt)
     _add_problem(p)
@@ -117,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="generate the C controller and build libnhmpc.a with CMake", formatter_class=fmt)
     _add_problem(p)
-    p.add_argument("--controller", default="nh", choices=OPTIMISING, help="controller variant")
+    p.add_argument("--controller", default=DEFAULT, choices=OPTIMISING,
+                   help="controller variant (nh-soft: the tail bounds as an exact penalty, robust from any start; nh: the paper's hard bounds)")
     p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's M; N for baseline)")
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")
@@ -178,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("robustness", help="closed loops from random initial states: feasibility, stabilisation, failure causes", formatter_class=fmt)
     _add_problem(p)
-    p.add_argument("--controllers", default="nh,baseline",
+    p.add_argument("--controllers", default=f"{DEFAULT},baseline",
                    help="comma-separated controllers, each with the problem's horizons (baseline: N; short: M; network controllers: M and tail N - M)")
     p.add_argument("--model", default=None, help="state network of nh, nh-nobounds and nh-soft (default: the shipped one for the problem and horizons)")
     p.add_argument("--backend", default="c", choices=("python", "c", "both"), help="controller backend (both: each controller on both, and whether they agree)")

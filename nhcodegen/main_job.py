@@ -2,9 +2,9 @@
 
     ./run.sh            (set-up, then ``python -m nhcodegen.main_job``)
 
-Steps: build the default (8, 22) neural horizon controller (skipped when up to date),
-build and run the firmware example through the top-level CMake, run the closed loops
-(pure-Python baseline, pure-Python nh, C nh through cffi), verify C against Python,
+Steps: build the default (8, 22) neural horizon controller (variants.DEFAULT, skipped when up
+to date), build and run the firmware example through the top-level CMake, run the closed loops
+(pure-Python baseline, the same controller in pure Python and in C through cffi), verify C against Python,
 write the timing report, and print a summary table.
 """
 
@@ -16,7 +16,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .variants import DEFAULT
+
 REPO = Path(__file__).resolve().parents[1]
+NH = f"{DEFAULT} (8, 22)"
 
 
 def _cli(*args: str) -> dict:
@@ -48,11 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     print("      " + ("up to date" if built["skipped"] else f"built in {built['seconds']:.1f} s"), flush=True)
     print("[2/6] firmware example (plain C, through the top-level CMake: the controller, its runtime and IPOPT)", flush=True)
     fw = _firmware(build_dir, out)
-    print("[3/6] closed loops: baseline (Python), nh (Python), nh (C through cffi)", flush=True)
+    print(f"[3/6] closed loops: baseline (Python), {DEFAULT} (Python), {DEFAULT} (C through cffi)", flush=True)
     rows = [
         ("baseline N=30", "python", _cli("simulate", "--controller", "baseline", "--horizon", "30")),
-        ("nh (8, 22)", "python", _cli("simulate", "--controller", "nh", "--horizon", "8", "--tail", "22")),
-        ("nh (8, 22)", "c/cffi", _cli("simulate", "--backend", "c", "--build", str(build_dir))),
+        (NH, "python", _cli("simulate", "--controller", DEFAULT, "--horizon", "8", "--tail", "22")),
+        (NH, "c/cffi", _cli("simulate", "--backend", "c", "--build", str(build_dir))),
     ]
     print(f"[4/6] nhcodegen verify {build_dir}", flush=True)
     ver = _cli("verify", str(build_dir))
@@ -65,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
         ms = s["solve_ms"]
         print(f"{name:<16}{backend:<10}{str(s['feasible']):>9}{s['cost']:>11.4f}{ms['median']:>11.3f}{ms['p95']:>9.3f}"
               f"{ms['max']:>9.3f}{s['iterations']['total']:>7}")
-    print(f"{'nh (8, 22)':<16}{'firmware':<10}{str(fw.get('feasible') == 1.0):>9}{fw.get('cost', float('nan')):>11.4f}"
+    print(f"{NH:<16}{'firmware':<10}{str(fw.get('feasible') == 1.0):>9}{fw.get('cost', float('nan')):>11.4f}"
           f"{'':>11}{'':>9}{fw.get('max_solve_ms', float('nan')):>9.3f}{'':>7}   (mean {fw.get('mean_solve_ms', float('nan')):.3f} ms)")
     py, c = rows[1][2], rows[2][2]
     rel = abs(c["cost"] - py["cost"]) / py["cost"]
-    print(f"\nC vs Python nh: |dJ|/J = {rel:.2e}; C median speed-up over Python baseline: "
+    print(f"\nC vs Python {DEFAULT}: |dJ|/J = {rel:.2e}; C median speed-up over Python baseline: "
           f"{rows[0][2]['solve_ms']['median'] / c['solve_ms']['median']:.1f}x")
     print(f"verify: {'passed' if ver['passed'] else 'FAILED ' + ', '.join(ver['failed_checks'])} "
           f"(max |du0| / max(1, |u0|) {ver['max_u0_diff']:.1e}, objective rel. {ver['max_objective_rel_diff']:.1e}, "

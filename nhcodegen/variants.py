@@ -64,6 +64,12 @@ VARIANTS: tuple[Variant, ...] = (
 )
 BY_NAME: dict[str, Variant] = {v.name: v for v in VARIANTS}
 
+# The controller `build`, `robustness` and the main job use without --controller: the neural
+# horizon with its tail bounds as an exact penalty, so a wrong prediction cannot make a solve
+# infeasible (docs/robustness.md: from random starts it stabilises 87-91 % where nh, the paper's
+# hard bounds, stabilises 73-74 %; the same nominal swing-up and solve).
+DEFAULT = "nh-soft"
+
 CONTROLLERS = tuple(v.name for v in VARIANTS if v.user)                   # simulate
 OPTIMISING = tuple(v.name for v in VARIANTS if v.user and v.optimising)   # build, robustness
 PAPER = tuple(v.name for v in VARIANTS if v.paper)                        # reproduce's rows

@@ -94,9 +94,17 @@ def small_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def nh_build(tmp_path_factory):
-    """The default (8, 22) neural horizon controller, built with the shipped network (read-only: copy it to change it)."""
+    """The default (8, 22) neural horizon controller (nh-soft: its tail bounds as an exact penalty),
+    built with the shipped network (read-only: copy it to change it)."""
     args = ("--horizon", 8, "--tail", 22)
     return shared(tmp_path_factory, "nh_build", _build(*args), *args)
+
+
+@pytest.fixture(scope="session")
+def nh_hard_build(tmp_path_factory):
+    """The paper's (8, 22) neural horizon controller: hard tail-bound rows, solved lazily (read-only)."""
+    args = ("--controller", "nh", "--horizon", 8, "--tail", 22)
+    return shared(tmp_path_factory, "nh_hard_build", _build(*args), *args)
 
 
 @pytest.fixture(scope="session")
@@ -127,8 +135,10 @@ def short_loop(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def nh_python_loop(tmp_path_factory):
-    """The (8, 22) neural horizon controller with the shipped network, pure Python, the problem's steps."""
-    return _reference_loop(tmp_path_factory, "nh_python_loop", "--controller", "nh", "--horizon", 8, "--tail", 22)
+    """The default (8, 22) neural horizon controller with the shipped network, pure Python, the problem's steps."""
+    from nhcodegen.variants import DEFAULT
+
+    return _reference_loop(tmp_path_factory, "nh_python_loop", "--controller", DEFAULT, "--horizon", 8, "--tail", 22)
 
 
 def pytest_report_header(config):

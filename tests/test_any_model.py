@@ -70,9 +70,9 @@ def test_c_and_python_closed_loops_and_verify_without_problem(pipeline, quad):
     work, elsewhere, train = pipeline
     c = json.loads(run_cli("simulate", "--backend", "c", "--build", work / "nh", "--steps", 30, "--json",
                            check=True, cwd=elsewhere).stdout)
-    py = json.loads(run_cli("simulate", "--controller", "nh", "--model", train["best"], "--steps", 30, "--json",
+    py = json.loads(run_cli("simulate", "--controller", c["controller"], "--model", train["best"], "--steps", 30, "--json",
                             check=True, cwd=elsewhere).stdout)
-    assert c["problem"] == py["problem"] == "planar_quadrotor"
+    assert c["problem"] == py["problem"] == "planar_quadrotor" and c["controller"] == "nh-soft"  # build's default
     assert c["steps_taken"] == py["steps_taken"] > 0
     assert abs(c["cost"] - py["cost"]) <= 1e-4 * abs(py["cost"])
     proc = run_cli("verify", work / "nh", "--steps", 30, cwd=elsewhere)

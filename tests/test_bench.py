@@ -23,7 +23,7 @@ def test_bench_json_is_well_formed(tmp_path):
     assert set(r["closed_loops"]) == {"c_nh", "c_nh_primal", "c_nh_mumps", "c_nh_mumps_primal", "c_baseline",
                                       "c_baseline_primal", "c_baseline_mumps", "python_baseline", "c_nh_tol6",
                                       "python_baseline_tol6", "c_nh_rows", "c_nh_rti", "c_nh_sqp", "c_baseline_rti",
-                                      "c_baseline_sqp"}
+                                      "c_baseline_sqp", "c_nh_soft"}
     for name, c in r["closed_loops"].items():
         s = c["solve_ms"]
         assert c["steps"] == 15 and 0 < s["median"] <= s["p95"] <= s["p99"] <= s["max"], name
@@ -34,22 +34,25 @@ def test_bench_json_is_well_formed(tmp_path):
     for a, b in (("c_nh", "c_nh_primal"), ("c_nh", "c_nh_mumps"), ("c_nh_primal", "c_nh_mumps_primal"),
                  ("c_baseline", "c_baseline_primal"), ("c_baseline", "c_baseline_mumps"), ("c_baseline_primal", "python_baseline"),
                  ("c_nh", "c_nh_tol6"), ("python_baseline", "python_baseline_tol6"), ("c_nh", "c_nh_rows"),
-                 ("c_nh", "c_nh_sqp"), ("c_baseline", "c_baseline_sqp")):  # SQP to convergence: the same optimum
+                 ("c_nh", "c_nh_sqp"), ("c_baseline", "c_baseline_sqp"),  # SQP to convergence: the same optimum
+                 ("c_nh", "c_nh_soft")):  # the default's soft tail bounds are inactive on the swing-up
         assert abs(loops[a]["cost"] - loops[b]["cost"]) < 1e-6 * loops[b]["cost"], (a, b)
     # the dual warm start takes fewer IPOPT iterations than the primal one
     assert loops["c_nh"]["iterations"] < loops["c_nh_primal"]["iterations"]
     assert all(v > 0 for v in r["ratios"].values())
+    assert {"c_baseline_over_c_nh", "c_baseline_over_c_nh_soft", "c_nh_soft_over_c_nh"} <= set(r["ratios"])
     assert set(r["datagen"]) == {"c", "python"} and r["training"]["epochs"] == 2
     assert all(d["samples"] == 40 and d["projected"] and d["seconds"] > 0 for d in r["datagen"].values())
     assert r["build_from_scratch_s"] > 0 and r["machine"]["cores"] >= 1
     # instructions per warm solve (callgrind): every C build, the pure-C solvers far below IPOPT's
     ins = r["instructions"]
     assert ins["steps"] == 15 and set(ins["per_warm_solve"]) == {"c_nh", "c_baseline", "c_nh_rti", "c_baseline_rti",
-                                                                 "c_nh_sqp", "c_baseline_sqp"}
+                                                                 "c_nh_sqp", "c_baseline_sqp", "c_nh_soft"}
     per = ins["per_warm_solve"]
     assert 0 < per["c_nh_rti"] < per["c_nh_sqp"] < per["c_nh"] and 0 < per["c_baseline_rti"] < per["c_baseline"]
     assert ins["ratios"] == {f"{a}_over_{b}": per[a] / per[b] for a, b in
-                             (("c_baseline", "c_nh"), ("c_baseline_rti", "c_nh_rti"), ("c_baseline_sqp", "c_nh_sqp"))}
+                             (("c_baseline", "c_nh"), ("c_baseline", "c_nh_soft"), ("c_baseline_rti", "c_nh_rti"),
+                              ("c_baseline_sqp", "c_nh_sqp"))}
     # the table of a result read back, with a loop that stopped at its first solve (no largest
     # solve after it): printed with a dash, not a crash
     from nhcodegen.bench import format_table

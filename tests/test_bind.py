@@ -16,7 +16,7 @@ from nhcodegen.bind import CController
 def test_two_controllers_in_one_process(nh_build, short_build, pendulum):
     with CController(nh_build) as a, CController(short_build) as b, CController(nh_build) as a2:
         assert a.module is a2.module and a.module is not b.module
-        assert (a.name, a.tail, b.name, b.tail) == ("nh", 22, "short", 0)
+        assert (a.name, a.tail, b.name, b.tail) == ("nh-soft", 22, "short", 0)
         x = pendulum.x_init
         ua, ia = a(x)
         ub, ib = b(x)
@@ -118,7 +118,7 @@ def test_dual_warm_start_same_loop_fewer_iterations(short_build, pendulum):
 def test_simulate_backend_c_matches_python(nh_build, nh_python_loop):
     c = json.loads(run_cli("simulate", "--backend", "c", "--build", nh_build, "--json", check=True).stdout)
     py = nh_python_loop
-    assert c["backend"] == "c" and c["controller"] == "nh" and c["feasible"]
+    assert c["backend"] == "c" and c["controller"] == "nh-soft" and c["feasible"]
     assert c["steps_taken"] == py["steps_taken"] == 250
     assert abs(c["cost"] - py["cost"]) / py["cost"] < 1e-7  # measured: 1.4e-9 (C as built vs the Python primal warm start)
 
@@ -249,19 +249,20 @@ def _loop(problem, c, steps):
 
 
 @pytest.mark.parametrize("narrow", [False, True])
-def test_lazy_tail_bounds_same_closed_loop(nh_build, tmp_path, narrow):
+def test_lazy_tail_bounds_same_closed_loop(nh_hard_build, tmp_path, narrow):
     """Lazy tail bounds (the default) against the rows in every solve: the same closed loop, where the
     bounds never bind (the swing-up) and where they do (a track of |p| <= 1.2: without them the plant
     leaves the box, so the fallback to the rows must happen)."""
     from nhcodegen.problem import load_problem
 
-    build_dir, problem = nh_build, load_problem("pendulum")
+    build_dir, problem = nh_hard_build, load_problem("pendulum")
     if narrow:
         from conftest import narrow_track
 
         model, network = narrow_track(tmp_path)
         build_dir = tmp_path / "nh_narrow"
-        run_cli("build", "--problem", model, "--horizon", 8, "--tail", 22, "--model", network, "-o", build_dir, check=True)
+        run_cli("build", "--problem", model, "--controller", "nh", "--horizon", 8, "--tail", 22, "--model", network,
+                "-o", build_dir, check=True)
         problem = load_problem(str(model))
     steps = 60
     with CController(build_dir) as lazy, CController(build_dir) as rows:
@@ -362,15 +363,17 @@ def test_remembered_option_lookups_change_no_iterate(nh_build, tmp_path):
     assert remembered == ipopt
 
 
-@pytest.mark.parametrize("lazy", [True, False])
-def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, pendulum, lazy):
+@pytest.mark.parametrize("lazy", [None, True, False])
+def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, nh_hard_build, pendulum, lazy):
     """get_trajectory's tail is the network at the plan's x_M (the MLP kernel's last evaluation,
-    or a new one), with the lazy tail rows (the relaxed solve's point) and with the rows."""
+    or a new one): with soft tail bounds (the default, None), and with the hard ones, lazy (the
+    relaxed solve's point) and as rows in every solve."""
     from nhcodegen.network import load_network
 
-    net = load_network(nh_build / "network.npz")
-    with CController(nh_build) as c:
-        assert c.set_lazy_tail_rows(lazy) == 0
+    build = nh_build if lazy is None else nh_hard_build
+    net = load_network(build / "network.npz")
+    with CController(build) as c:
+        assert lazy is None or c.set_lazy_tail_rows(lazy) == 0
         M = c.api.const("M")
         x = np.asarray(pendulum.x_init, dtype=float)
         for _ in range(30):
@@ -379,3 +382,4 @@ def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, pendulum, lazy):
             xs, _ = c.predicted()
             np.testing.assert_allclose(xs[M + 1:].ravel(), net(xs[M]), rtol=1e-12, atol=1e-12)
             x = np.asarray(pendulum.step_function()(x, u)).ravel()
+

@@ -263,7 +263,7 @@ def test_build_produces_the_files(nh_build):
                  "nhmpc_functions.c", "main_nhmpc"):
         assert (nh_build / name).is_file(), name
     man = json.loads((nh_build / "manifest.json").read_text())
-    assert man["settings"]["controller"] == "nh" and man["ocp"]["horizon"] == 8 and man["ocp"]["tail"] == 22
+    assert man["settings"]["controller"] == "nh-soft" and man["ocp"]["horizon"] == 8 and man["ocp"]["tail"] == 22
     assert len(man["input_hash"]) == 64 and man["network"]["digest"] and man["generator_version"]
     for name, digest in man["files"].items():
         import hashlib

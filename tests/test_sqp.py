@@ -19,7 +19,7 @@ from nhcodegen.simulate import run_closed_loop
 @pytest.fixture(scope="session")
 def nh_rti(tmp_path_factory):
     out = tmp_path_factory.mktemp("sqp") / "nh_rti"
-    run_cli("build", "--solver", "rti", "-o", out, check=True)
+    run_cli("build", "--solver", "rti", "--controller", "nh", "-o", out, check=True)  # with tail-bound rows
     return out
 
 

@@ -100,7 +100,8 @@ def test_shipped_network_of_an_example_model_is_found_with_the_problems_horizons
     problem = load_problem(str(path))
     args = cli.build_parser().parse_args(["build", "--problem", str(path), "-o", "unused"])
     ctrl, horizon, tail = cli.resolve_controller(args, problem)
-    assert (ctrl, horizon, tail) == ("nh", problem.short_horizon, problem.horizon - problem.short_horizon) == ("nh", *horizons)
+    assert (ctrl, horizon, tail) == (variants.DEFAULT, problem.short_horizon, problem.horizon - problem.short_horizon)
+    assert (horizon, tail) == horizons and variants.get(ctrl).network == "state"
     shipped = default_model(problem, "state", horizon, tail)
     assert shipped.parent == REPO / "nhcodegen" / "data" and shipped.name == f"{model}_state_{horizon}_{tail}.npz"
     net = controller_network(problem, ctrl, horizon, tail, None)
@@ -109,4 +110,4 @@ def test_shipped_network_of_an_example_model_is_found_with_the_problems_horizons
     assert net.metadata["problem_digest"] == problem.digest()
     # --horizon alone keeps the tail reaching to the problem's N
     args = cli.build_parser().parse_args(["build", "--problem", str(path), "--horizon", "10", "-o", "unused"])
-    assert cli.resolve_controller(args, problem) == ("nh", 10, problem.horizon - 10)
+    assert cli.resolve_controller(args, problem) == (variants.DEFAULT, 10, problem.horizon - 10)
