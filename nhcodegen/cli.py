@@ -206,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (cosine decay to 1e-5)")
     p.add_argument("--anchor", action="store_true", help="state networks: shift the output so that x_ref maps exactly "
                    "onto the tail x_ref, ..., x_ref (the closed loop's rest then needs no extra IPOPT iteration)")
+    p.add_argument("--optimism-weight", type=float, default=0.0,
+                   help="state networks: weight of a penalty on a predicted tail cost below the label's (relative, squared); "
+                        "0: the paper's MSE alone")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", default="models", help="output directory")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -560,7 +563,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         hidden = tuple(int(h) for h in args.hidden.split(","))
     except ValueError:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
-    spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr, anchor=args.anchor)
+    spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr, anchor=args.anchor,
+                     optimism_weight=args.optimism_weight)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
                    progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:

@@ -49,6 +49,10 @@ class TrainSpec:
     # shift a state network's output so that the regulated point maps exactly onto its own
     # tail (anchor_at_reference): the closed loop's rest is then a fixed point of the shift
     anchor: bool = False
+    # state networks: weight of a penalty on a predicted tail cost below the label's (relative,
+    # squared). The controller's optimiser moves x_M to where the predicted tail is cheap, so an
+    # optimistic error is the one it finds and follows (docs/robustness.md); 0 is the paper's MSE.
+    optimism_weight: float = 0.0
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
@@ -61,6 +65,11 @@ class TrainSpec:
             raise NhError("batch_size and lr must be positive", args_named=("batch_size", "lr"))
         if self.anchor and self.kind != "state":
             raise NhError(f"anchor: only for state networks (kind {self.kind}); train without --anchor", args_named=("anchor",))
+        if not (self.optimism_weight >= 0 and np.isfinite(self.optimism_weight)):
+            raise NhError(f"optimism weight {self.optimism_weight}: must be a finite number >= 0", args_named=("optimism_weight",))
+        if self.optimism_weight and self.kind != "state":
+            raise NhError(f"optimism weight: only for state networks (kind {self.kind}); train without --optimism-weight",
+                          args_named=("optimism_weight",))
 
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +97,19 @@ def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> t
         raise NhError(f"kind imitation: not available for a problem with parameters ({', '.join(problem.parameters)}); "
                       "train a state or cost network", args_named=("kind",))
     return X[:, 0], U[:, 0]
+
+
+def tail_cost_terms(problem: Problem, data: Dataset, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """What the controller's tail cost needs of a state label: each sample's reference state
+    (its parameters' for a problem with parameters) and the per-stage weights (Q, P last), so
+    that cost(y) = sum_j (y_j - ref)' W_j (y_j - ref) is the objective's term of a tail y."""
+    _, tail, _, P = data.tails(split)
+    if problem.n_p:
+        refs = np.array([problem.reference_at(p)[0] for p in P])
+    else:
+        refs = np.broadcast_to(problem.x_ref, (len(tail), problem.nx))
+    weights = np.stack([problem.Q] * (tail.shape[1] - 1) + [problem.P])
+    return np.ascontiguousarray(refs, dtype=float), weights
 
 
 def check_anchor(problem: Problem) -> None:
@@ -126,8 +148,10 @@ def _standardiser(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.where(std > 1e-8, std, 1.0)
 
 
-def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, progress=None) -> MLP:
-    """Train one MLP; ``progress(epoch, loss)`` is called every few epochs."""
+def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, progress=None,
+        tail_cost: tuple[np.ndarray, np.ndarray] | None = None) -> MLP:
+    """Train one MLP; ``progress(epoch, loss)`` is called every few epochs. ``tail_cost``
+    (tail_cost_terms) is needed with spec.optimism_weight."""
     try:
         import torch
     except ImportError:
@@ -155,13 +179,35 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=spec.epochs, eta_min=spec.lr_final)
     n = xs.shape[0]
     loss_fn = torch.nn.MSELoss()
+    optimism = None
+    if spec.optimism_weight:
+        refs, weights = tail_cost
+        stages = weights.shape[0]
+        w = torch.as_tensor(weights, dtype=torch.float32)
+        mean_t, std_t = (torch.as_tensor(a, dtype=torch.float32) for a in (out_mean, out_std))
+        refs_t = torch.as_tensor(refs, dtype=torch.float32)[:, None, :]
+
+        def cost(y_std, idx):  # the tail cost of standardised outputs
+            d = (y_std * std_t + mean_t).reshape(len(idx), stages, -1) - refs_t[idx]
+            return torch.einsum("bsi,sij,bsj->b", d, w, d)
+
+        all_idx = torch.arange(n)
+        cost_true = cost(ys, all_idx)
+        # relative to the label's cost, floored at the median so that near-zero tails do not dominate
+        cost_scale = cost_true + cost_true.median()
+
+        def optimism(pred, idx):
+            return spec.optimism_weight * torch.mean((torch.relu(cost_true[idx] - cost(pred, idx)) / cost_scale[idx]) ** 2)
     for epoch in range(spec.epochs):
         perm = torch.randperm(n, generator=gen)
         total = torch.zeros(())  # summed as a tensor: no synchronising .item() per step
         for start in range(0, n, spec.batch_size):
             idx = perm[start:start + spec.batch_size]
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(model(xs[idx]), ys[idx])
+            pred = model(xs[idx])
+            loss = loss_fn(pred, ys[idx])
+            if optimism is not None:
+                loss = loss + optimism(pred, idx)
             loss.backward()
             opt.step()
             total += loss.detach() * len(idx)
@@ -283,7 +329,8 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
     plain data (arrays and numbers), so that a worker process or a Dask task can return it."""
     x, y = features_labels(problem, data, spec.kind, "train")
     t0 = time.perf_counter()
-    net = fit(x, y, spec, seed, progress)
+    net = fit(x, y, spec, seed, progress,
+              tail_cost_terms(problem, data, "train") if spec.optimism_weight else None)
     anchor_shift = anchor_at_reference(net, problem) if spec.anchor else None
     if problem.n_p:  # what the controllers check a network's inputs against (as its saved metadata says)
         net.metadata["parameters"] = list(problem.parameters)

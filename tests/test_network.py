@@ -163,3 +163,47 @@ def test_anchor_refused_where_it_cannot_hold():
     setpoint = load_problem(str(REPO / "examples" / "models" / "pendulum_setpoint.py"))
     with pytest.raises(NhError, match="run-time parameters"):
         anchor_at_reference(_random_mlp(n_in=4 + setpoint.n_p), setpoint)
+
+
+def _under_prediction(net, x, refs, weights, y):
+    """Mean relative shortfall of the predicted tail cost below the label's (what the penalty acts on)."""
+    def cost(t):
+        d = t.reshape(len(t), weights.shape[0], -1) - refs[:, None, :]
+        return np.einsum("bsi,sij,bsj->b", d, weights, d)
+
+    true, pred = cost(y), cost(net(x))
+    return float(np.mean(np.maximum(true - pred, 0) / (true + np.median(true))))
+
+
+def test_optimism_weight_cuts_the_predicted_tail_costs_below_the_labels(small_dataset, pendulum):
+    """train --optimism-weight: the same seed and epochs, with the penalty on a predicted tail cost
+    below the label's, fall short of the labels' tail costs less (on the training and the validation
+    split), and the weight is recorded in the network's training settings."""
+    from nhcodegen.dataset import load_dataset
+    from nhcodegen.train import features_labels, tail_cost_terms
+
+    data = load_dataset(small_dataset)
+    x, y = features_labels(pendulum, data, "state", "train")
+    xv, yv = features_labels(pendulum, data, "state", "val")
+    terms, terms_val = tail_cost_terms(pendulum, data, "train"), tail_cost_terms(pendulum, data, "val")
+    # the weights are the objective's: Q on every tail stage but the last, P on the last
+    assert terms[1].shape == (22, 4, 4) and np.array_equal(terms[1][0], pendulum.Q) and np.array_equal(terms[1][-1], pendulum.P)
+    shortfall = {}
+    for weight in (0.0, 10.0):
+        spec = TrainSpec("state", epochs=150, optimism_weight=weight)
+        net = fit(x, y, spec, 0, tail_cost=terms if weight else None)
+        shortfall[weight] = (_under_prediction(net, x, *terms, y), _under_prediction(net, xv, *terms_val, yv))
+    print("shortfall (train, val) without and with the penalty:", shortfall)
+    assert shortfall[10.0][0] < 0.5 * shortfall[0.0][0] and shortfall[10.0][1] < shortfall[0.0][1]
+
+
+@pytest.mark.parametrize("spec, fragment", [
+    (TrainSpec("state", optimism_weight=-1.0), "must be a finite number >= 0"),
+    (TrainSpec("state", optimism_weight=float("nan")), "must be a finite number >= 0"),
+    (TrainSpec("cost", optimism_weight=1.0), "only for state networks"),
+])
+def test_optimism_weight_refused_where_it_cannot_act(spec, fragment):
+    from nhcodegen.errors import NhError
+
+    with pytest.raises(NhError, match=fragment):
+        spec.check()

@@ -410,3 +410,28 @@ def test_mass_network_in_c_equals_python_when_the_mass_changes(tmp_path_factory)
     assert [(e["time"], e["value"]) for e in r["parameter_schedule"]] == [(0.0, 0.05), (0.3, 0.2)]
     assert r["passed"], r["failed_checks"]
     assert r["solved_fraction"] == 1.0 and r["max_u0_diff"] < 1e-6 and r["cost_rel_diff"] < 1e-6
+
+
+def test_optimism_penalty_costs_each_tail_at_its_own_parameters(quad_nh):
+    """The tail cost that train --optimism-weight compares is the controller's: each sample's tail
+    against the reference at its own parameters (the quadrotor's hover thrust and setpoint move),
+    Q on every stage but the last, P on the last; and a network trains with it."""
+    from nhcodegen.dataset import load_dataset
+    from nhcodegen.network import load_network
+    from nhcodegen.train import TrainSpec, tail_cost_terms, train
+
+    quad, work, _ = quad_nh
+    data = load_dataset(work / "q.npz")
+    refs, weights = tail_cost_terms(quad, data, "train")
+    _, tail, _, P = data.tails("train")
+    assert len({tuple(r) for r in refs}) > 1  # the reference moves with the parameters
+    for i in np.random.default_rng(SEED).choice(len(tail), 5, replace=False):
+        x_ref, u_ref = quad.reference_at(P[i])
+        d_last = tail[i, -1] - x_ref
+        expected = sum(quad.stage_cost(x, u_ref, P[i]) for x in tail[i, :-1]) + d_last @ quad.P @ d_last
+        d = tail[i] - refs[i]
+        assert np.einsum("si,sij,sj->", d, weights, d) == pytest.approx(expected, rel=1e-12)
+    report = train(work / "q.npz", TrainSpec("state", epochs=5, hidden=(16, 16), optimism_weight=5.0), seeds=1, keep=1,
+                   out_dir=work / "models_optimism", workers=1, progress=False)
+    assert load_network(report["best"]).metadata["training"]["optimism_weight"] == 5.0
+
