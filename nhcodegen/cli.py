@@ -190,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds and the per-start records")
     p.add_argument("--records", default=None, help="per-start records, one JSON line per start and controller (default: OUTPUT/records.jsonl)")
     p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit [s] (as firmware would set it)")
+    p.add_argument("--cold-starts", type=int, default=None,
+                   help="starting points of each loop's first solve, the best kept (the runtime option cold_starts; default: its default, 1)")
     _add_param(p, "every run (default for a problem with parameters: constant values drawn from their box with each start)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
@@ -540,13 +542,18 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise NhError(f"--workers {args.workers}: must be a positive integer")
     if args.max_wall_time is not None and not args.max_wall_time > 0:
         raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
+    from .options import COLD_GUESSES
+
+    if args.cold_starts is not None and not 1 <= args.cold_starts <= COLD_GUESSES:
+        raise NhError(f"--cold-starts {args.cold_starts}: must be an integer from 1 to {COLD_GUESSES}")
     problem = load_problem(args.problem)
     from .parameters import parse_schedule
 
     schedule = parse_schedule(args.param, problem)  # refused before anything is built
     backends = ["c", "python"] if args.backend == "both" else [args.backend]
     out = Path(args.output)
-    specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time)
+    specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time,
+                        cold_starts=args.cold_starts)
     records = Path(args.records) if args.records else out / "records.jsonl"
     r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
             workers=args.workers, progress=_progress(args), records=records, scheduler=args.scheduler,

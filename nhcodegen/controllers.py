@@ -15,9 +15,10 @@ import numpy as np
 
 from .network import MLP
 from .ocp import OCP, project_x0, x0_outside_box
-from .options import ipopt_warm_start_options
+from .options import defaults as option_defaults, ipopt_warm_start_options
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+TIME_LIMIT_STATUSES = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
 
 
 @dataclasses.dataclass
@@ -63,16 +64,19 @@ class PythonMPC:
     ``warm_start="primal-dual"`` is the generated C controller's default: after a successful
     solve the next one starts from the shifted primal and dual solution, with the pushes and
     the barrier of the option table (:func:`options.ipopt_warm_start_options`); a solve with
-    no previous solution is a cold start with IPOPT's own mu_init, as in C."""
+    no previous solution is a cold start with IPOPT's own mu_init, as in C, from each of the
+    first ``cold_starts`` starting points of :meth:`OCP.cold_guess` (the runtime option of the
+    same name; the solution of lowest objective is kept)."""
 
     backend = "python"
 
-    def __init__(self, ocp: OCP, *, warm_start: str = "primal", expand: bool = True):
+    def __init__(self, ocp: OCP, *, warm_start: str = "primal", expand: bool = True, cold_starts: int | None = None):
         if warm_start not in ("primal", "primal-dual"):
             raise ValueError(f"warm_start must be 'primal' or 'primal-dual', got {warm_start!r}")
         self.ocp, self.problem = ocp, ocp.problem
         self.name = ocp.spec.controller
         self.warm_start = warm_start
+        self.cold_starts = int(option_defaults()["cold_starts"] if cold_starts is None else cold_starts)
         self.solver = ocp.nlpsol(expand=expand)
         self.warm_solver = (ocp.nlpsol(expand=expand, extra=ipopt_warm_start_options())
                             if warm_start == "primal-dual" else None)
@@ -136,7 +140,10 @@ class PythonMPC:
         if x0_outside_box(self.problem, x):
             return self._fail(SolveInfo(False, "X0_Out_Of_Bounds", 0, 0.0))
         x = project_x0(self.problem, x)
-        sol, info = self.solve(x, self.warm_start_guess(x))
+        if self.w_opt is None:
+            sol, info = self._cold_solve(x)
+        else:
+            sol, info = self.solve(x, self.warm_start_guess(x))
         w = np.asarray(sol["x"]).reshape(-1)
         if not info.success or not np.isfinite(w).all():
             return self._fail(info)
@@ -145,6 +152,25 @@ class PythonMPC:
         self.lam_g = np.asarray(sol["lam_g"]).reshape(-1)
         u0 = self.ocp.inputs(self.w_opt)[0]
         return np.clip(u0, self.problem.u_lb, self.problem.u_ub), info
+
+    def _cold_solve(self, x: np.ndarray):
+        """The solve from each cold starting point; the accepted one of lowest objective (else
+        the first's failure), with the iterations of all of them."""
+        best, first, iterations, elapsed = None, None, 0, 0.0
+        for g in range(self.cold_starts):
+            guess = self.ocp.cold_guess(x, g, self.params)
+            if guess is None:
+                continue
+            sol, info = self.solve(x, guess)
+            iterations, elapsed = iterations + info.iterations, elapsed + info.solve_time
+            accepted = info.success and np.isfinite(np.asarray(sol["x"])).all()
+            if accepted and (best is None or info.objective < best[1].objective):
+                best = (sol, info)
+            first = first or (sol, info)
+            if info.status in TIME_LIMIT_STATUSES:  # the whole solve's time is up
+                break
+        sol, info = best or first
+        return sol, dataclasses.replace(info, iterations=iterations, solve_time=elapsed)
 
     def predicted_states(self) -> np.ndarray | None:
         return None if self.w_opt is None else self.ocp.states(self.w_opt, self.params)

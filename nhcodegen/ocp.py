@@ -445,6 +445,28 @@ class OCP:
             w0[idx] = x_init
         return w0
 
+    def cold_guess(self, x_init: np.ndarray, g: int, params: np.ndarray | None = None) -> np.ndarray | None:
+        """Starting point ``g`` of a solve with no plan to shift (the runtime option cold_starts;
+        the C controller's NAME_cold_guess makes the same): 0, :meth:`initial_guess`; 1-3, the
+        model rolled out from x_init under the constant input u_lb, u_ub or their midpoint (input
+        bounds are finite: Problem checks), each state clipped into its box and the rollout going
+        on from there. None where the model's step is not finite."""
+        if g == 0:
+            return self.initial_guess(x_init)
+        lo, hi = self.problem.u_lb, self.problem.u_ub
+        u = (lo, hi, 0.5 * (lo + hi))[g - 1]
+        step, extra = self.problem.step_function(), ([] if params is None else [params])
+        w = np.zeros(self.n_w)
+        w[self.x_index[0]] = x = np.asarray(x_init, dtype=float)
+        for k in range(self.M):
+            w[self.u_index[k]] = u
+            x = np.asarray(step(x, u, *extra), dtype=float).reshape(-1)
+            if not np.isfinite(x).all():
+                return None
+            x = np.clip(x, self.lbw[self.x_index[k + 1]], self.ubw[self.x_index[k + 1]])
+            w[self.x_index[k + 1]] = x
+        return w
+
     def shift(self, w_opt: np.ndarray) -> np.ndarray:
         """Shift the primal solution one stage forward; the last stage is repeated."""
         w = np.empty_like(w_opt)

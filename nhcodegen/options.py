@@ -30,8 +30,10 @@ APPLY_SQP_INT = "sqp_int"            # the SQP/RTI controller: an integer settin
 APPLY_SQP_NUM = "sqp_num"            # the SQP/RTI controller: a real setting of its own
 APPLY_WARM_EXTEND = "warm_extend"    # the controller's own: the last stage of the shifted warm start
 APPLY_NET_HESSIAN = "net_hessian"    # the controller's own: the network's curvature in the Hessian or not
+APPLY_COLD_STARTS = "cold_starts"    # the controller's own: the starting points of a solve with no plan
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
-          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM, APPLY_WARM_EXTEND, APPLY_NET_HESSIAN)
+          APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM, APPLY_WARM_EXTEND, APPLY_NET_HESSIAN,
+          APPLY_COLD_STARTS)
 
 # the solvers a controller can be generated with (nhcodegen build --solver); IPOPT is the default
 SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP = "ipopt", "rti", "sqp"
@@ -40,6 +42,7 @@ _IPOPT_ONLY = (SOLVER_IPOPT,)
 _SQP_FAMILY = (SOLVER_RTI, SOLVER_SQP)
 
 POSITIVE_MAX = 1e20  # the largest value a positive real option accepts
+COLD_GUESSES = 4  # the starting points a cold solve can try (OCP.cold_guess)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,6 +197,15 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "it; 1 the model's step from the stage before under its input", integer=True, default=0),
     RuntimeOption("network_hessian", 0, 1, APPLY_NET_HESSIAN, "1: the exact Hessian of the network terms; 0: "
                   "Gauss-Newton (the network's curvature left out; no effect without a network)", integer=True, default=1),
+    # measured (docs/robustness.md): the neural horizon's objective has local minima that a cold
+    # start from x0 falls into; 4 starting points stabilise one more of 100 random pendulum starts
+    # (nh-soft, C) but make the first solve up to 4 solves long (159 ms for the baseline's worst),
+    # so not the default; warm solves follow their plan and stay one solve
+    RuntimeOption("cold_starts", 1, COLD_GUESSES, APPLY_COLD_STARTS, "starting points of a solve with no plan to "
+                  "shift (the first after init or reset), the solution of lowest objective kept: 1, x0 at every "
+                  "stage and zero inputs; 2-4 add the model rolled out from x0 under the constant input u_lb, u_ub "
+                  "and their midpoint (each state clipped into its box). Each "
+                  "runs to its own max_iter; the time limits hold for the whole solve", integer=True, default=1),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import NhError
 from . import variants
+from .options import COLD_GUESSES
 from .simulate import BOUND_TOLERANCE, STABILISED_TOL, final_deviation, run_closed_loop
 
 STABLE_TOL = STABILISED_TOL  # stabilised: the final state within this of x_ref (simulate's one definition)
@@ -62,6 +63,7 @@ class ControllerSpec:
     build_dir: str | None = None  # C backend
     model: str | None = None  # network file (None: the shipped one)
     max_wall_time: float | None = None  # per-solve wall-clock limit [s]
+    cold_starts: int | None = None  # starting points of a solve with no plan (None: the option's default)
 
     @property
     def label(self) -> str:
@@ -74,6 +76,8 @@ class ControllerSpec:
             c = CController(self.build_dir)
             if self.max_wall_time is not None and c.set_option("max_wall_time", self.max_wall_time) != 0:
                 raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
+            if self.cold_starts is not None and c.set_option("cold_starts", self.cold_starts) != 0:
+                raise NhError(f"--cold-starts {self.cold_starts}: must be an integer from 1 to {COLD_GUESSES}")
             return c
         from .controllers import PythonMPC
         from .models import controller_network
@@ -81,7 +85,8 @@ class ControllerSpec:
 
         network = controller_network(problem, self.controller, self.horizon, self.tail, self.model)
         extra = {"max_wall_time": self.max_wall_time} if self.max_wall_time is not None else None
-        return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra))
+        return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra),
+                         cold_starts=self.cold_starts)
 
 
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
@@ -249,7 +254,7 @@ def format_table(r: dict[str, Any]) -> str:
 
 def build_specs(problem, problem_spec: str, names: list[str], backends: list[str], out_dir: Path,
                 model: str | None = None, max_wall_time: float | None = None,
-                horizons: tuple[int, int] | None = None) -> dict[str, ControllerSpec]:
+                horizons: tuple[int, int] | None = None, cold_starts: int | None = None) -> dict[str, ControllerSpec]:
     """A spec per (controller, backend), with the problem's horizons (``horizons``: the network
     controllers' (M, tail) instead, those of their network); C controllers are built here."""
     from .bind import compile_module
@@ -270,6 +275,6 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
                 build(BuildSettings(name, h, t, problem_spec, net), build_dir)
                 compile_module(build_dir)  # once here, not in every worker
                 build_dir = str(build_dir.absolute())  # workers (a cluster's too) may run elsewhere
-            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time)
+            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time, cold_starts)
             specs[s.label] = s
     return specs

@@ -383,3 +383,37 @@ def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, nh_hard_build, pend
             np.testing.assert_allclose(xs[M + 1:].ravel(), net(xs[M]), rtol=1e-12, atol=1e-12)
             x = np.asarray(pendulum.step_function()(x, u)).ravel()
 
+
+COLD_SEED = 0  # the robustness starts of seed 0; start 30 is one where the cold solve from x0 finds a worse local minimum
+
+
+def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum):
+    """cold_starts 4: the first solve tries the rolled-out starting points too and keeps the
+    solution of lowest objective, the one the Python twin keeps from the same points; from a
+    start where the solve from x0 ends in a worse local minimum, that is a lower objective."""
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    print(f"seed {COLD_SEED}")
+    x0 = initial_states(pendulum, 100, COLD_SEED)[30]
+    first = {}
+    with CController(nh_build) as c:
+        assert c.manifest["ocp"]["runtime_defaults"]["cold_starts"] == 1
+        for n in (1, 4):
+            c.reset()
+            assert c.set_option("cold_starts", n) == 0
+            u, info = c(x0)
+            assert info.success
+            first[n] = (u, info)
+        assert c.set_option("cold_starts", 0) == 23 and c.set_option("cold_starts", 5) == 23
+    ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
+    py = PythonMPC(ocp, cold_starts=4)
+    each = [py.solve(x0, ocp.cold_guess(x0, g))[1] for g in range(4)]
+    assert all(i.success for i in each)
+    u_py, info_py = py(x0)
+    assert info_py.objective == min(i.objective for i in each) and info_py.iterations == sum(i.iterations for i in each)
+    u4, info4 = first[4]
+    assert info4.objective == pytest.approx(info_py.objective, rel=1e-8) and np.allclose(u4, u_py, atol=1e-6)
+    assert info4.objective < first[1][1].objective - 1.0 and info4.iterations > first[1][1].iterations

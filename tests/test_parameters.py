@@ -435,3 +435,35 @@ def test_optimism_penalty_costs_each_tail_at_its_own_parameters(quad_nh):
                    out_dir=work / "models_optimism", workers=1, progress=False)
     assert load_network(report["best"]).metadata["training"]["optimism_weight"] == 5.0
 
+
+def test_cold_starts_on_a_two_input_model_with_parameters(quad_nh):
+    """The quadrotor (2 inputs, a hover thrust that moves with the mass): the rolled-out starting
+    points follow the model at the set parameters inside the box, and the C controller with
+    cold_starts 4 keeps the same first solution as the Python twin."""
+    from nhcodegen.bind import CController
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.network import load_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    quad, work, report = quad_nh
+    ocp = OCP(quad, OCPSpec("nh", 6, 14), load_network(report["best"]))
+    p = np.array([1.2, 0.45])
+    x0s = initial_states(quad, 3, SEED)
+    for x0 in x0s:
+        mid = ocp.cold_guess(x0, 3, p)
+        np.testing.assert_array_equal(ocp.inputs(mid), np.tile((quad.u_lb + quad.u_ub) / 2, (6, 1)))
+        xs = ocp.states(mid, p)[:7]
+        assert np.all(xs >= quad.x_lb) and np.all(xs <= quad.x_ub)
+        light = ocp.cold_guess(x0, 2, np.array([1.2, 0.4]))  # full thrust: a lighter quadrotor climbs faster
+        assert ocp.states(light, p)[6, 1] >= ocp.states(ocp.cold_guess(x0, 2, p), p)[6, 1]
+    with CController(work / "nh") as c:
+        assert c.set_option("cold_starts", 4) == 0
+        py = PythonMPC(ocp, cold_starts=4)
+        for x0 in x0s:
+            c.reset(), py.reset()
+            c.set_parameters(p), py.set_parameters(p)
+            (u_c, info_c), (u_py, info_py) = c(x0), py(x0)
+            assert info_c.success and info_py.success
+            assert info_c.objective == pytest.approx(info_py.objective, rel=1e-7), x0
+            np.testing.assert_allclose(u_c, u_py, atol=1e-5)
