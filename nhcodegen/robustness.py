@@ -85,8 +85,10 @@ class ControllerSpec:
 
         network = controller_network(problem, self.controller, self.horizon, self.tail, self.model)
         extra = {"max_wall_time": self.max_wall_time} if self.max_wall_time is not None else None
+        # the C controller's warm start (its default): --backend both then compares one algorithm, whose
+        # local solution where a solve is nearly infeasible depends on the duals it starts from
         return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra),
-                         cold_starts=self.cold_starts)
+                         warm_start="primal-dual", cold_starts=self.cold_starts)
 
 
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
