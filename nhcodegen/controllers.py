@@ -155,7 +155,8 @@ class PythonMPC:
 
     def _cold_solve(self, x: np.ndarray):
         """The solve from each cold starting point; the accepted one of lowest objective (else
-        the first's failure), with the iterations of all of them."""
+        the first's failure), with the iterations of all of them. Each IPOPT run has its own time
+        limits here (the C controller's max_wall_time holds for the whole solve)."""
         best, first, iterations, elapsed = None, None, 0, 0.0
         for g in range(self.cold_starts):
             guess = self.ocp.cold_guess(x, g, self.params)

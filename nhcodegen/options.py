@@ -205,7 +205,8 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "shift (the first after init or reset), the solution of lowest objective kept: 1, x0 at every "
                   "stage and zero inputs; 2-4 add the model rolled out from x0 under the constant input u_lb, u_ub "
                   "and their midpoint (each state clipped into its box). Each "
-                  "runs to its own max_iter; the time limits hold for the whole solve", integer=True, default=1),
+                  "runs to its own max_iter and max_cpu_time, as a new handle's first solve; max_wall_time holds for the "
+                  "whole solve", integer=True, default=1),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

@@ -397,23 +397,28 @@ def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum
     from nhcodegen.robustness import initial_states
 
     print(f"seed {COLD_SEED}")
-    x0 = initial_states(pendulum, 100, COLD_SEED)[30]
-    first = {}
+    ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
     with CController(nh_build) as c:
         assert c.manifest["ocp"]["runtime_defaults"]["cold_starts"] == 1
-        for n in (1, 4):
-            c.reset()
-            assert c.set_option("cold_starts", n) == 0
-            u, info = c(x0)
-            assert info.success
-            first[n] = (u, info)
         assert c.set_option("cold_starts", 0) == 23 and c.set_option("cold_starts", 5) == 23
-    ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
-    py = PythonMPC(ocp, cold_starts=4)
-    each = [py.solve(x0, ocp.cold_guess(x0, g))[1] for g in range(4)]
-    assert all(i.success for i in each)
-    u_py, info_py = py(x0)
-    assert info_py.objective == min(i.objective for i in each) and info_py.iterations == sum(i.iterations for i in each)
-    u4, info4 = first[4]
-    assert info4.objective == pytest.approx(info_py.objective, rel=1e-8) and np.allclose(u4, u_py, atol=1e-6)
-    assert info4.objective < first[1][1].objective - 1.0 and info4.iterations > first[1][1].iterations
+        # 5 and 32: starts where each start must run on a handle that forgot the one before
+        for start in (5, 30, 32):
+            x0 = initial_states(pendulum, 100, COLD_SEED)[start]
+            first = {}
+            for n in (1, 4):
+                c.reset()
+                assert c.set_option("cold_starts", n) == 0
+                first[n] = c(x0)
+                assert first[n][1].success
+            py = PythonMPC(ocp, cold_starts=4)
+            each = [py.solve(x0, ocp.cold_guess(x0, g))[1] for g in range(4)]
+            assert all(i.success for i in each)
+            u_py, info_py = py(x0)
+            assert info_py.objective == min(i.objective for i in each)
+            assert info_py.iterations == sum(i.iterations for i in each)
+            u4, info4 = first[4]
+            assert info4.objective == pytest.approx(info_py.objective, rel=1e-8), start
+            assert np.allclose(u4, u_py, atol=1e-6), start
+            assert info4.objective <= first[1][1].objective and info4.iterations > first[1][1].iterations
+            if start == 30:  # the solve from x0 alone ends in a worse local minimum there
+                assert info4.objective < first[1][1].objective - 1.0
