@@ -198,9 +198,9 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
     RuntimeOption("network_hessian", 0, 1, APPLY_NET_HESSIAN, "1: the exact Hessian of the network terms; 0: "
                   "Gauss-Newton (the network's curvature left out; no effect without a network)", integer=True, default=1),
     # measured (docs/robustness.md): the neural horizon's objective has local minima that a cold
-    # start from x0 falls into; 4 starting points stabilise one more of 100 random pendulum starts
-    # (nh-soft, C) but make the first solve up to 4 solves long (159 ms for the baseline's worst),
-    # so not the default; warm solves follow their plan and stay one solve
+    # start from x0 falls into (start 30 of seed 0: J 214 -> 106), but over 100 random pendulum
+    # starts 4 starting points stabilise 2 more with nh and 1 fewer with nh-soft (C) and make the
+    # first solve up to 4 solves long, so not the default; warm solves stay one solve
     RuntimeOption("cold_starts", 1, COLD_GUESSES, APPLY_COLD_STARTS, "starting points of a solve with no plan to "
                   "shift (the first after init or reset), the solution of lowest objective kept: 1, x0 at every "
                   "stage and zero inputs; 2-4 add the model rolled out from x0 under the constant input u_lb, u_ub "
