@@ -82,11 +82,7 @@ def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> t
     if kind == "state":
         return x_M, tail.reshape(len(tail), -1)
     if kind == "cost":
-        if problem.n_p:  # the reference at each sample's parameters
-            refs = [problem.reference_at(p) for p in P]
-            x_ref, u_ref = np.array([r[0] for r in refs])[:, None, :], np.array([r[1] for r in refs])[:, None, :]
-        else:
-            x_ref, u_ref = problem.x_ref, problem.u_ref
+        x_ref, u_ref = (r[:, None, :] for r in sample_references(problem, P, len(tail)))
         tail = tail - x_ref
         state_cost = np.einsum("ski,ij,skj->s", tail[:, :-1], problem.Q, tail[:, :-1])
         state_cost += np.einsum("si,ij,sj->s", tail[:, -1], problem.P, tail[:, -1])
@@ -99,17 +95,21 @@ def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> t
     return X[:, 0], U[:, 0]
 
 
+def sample_references(problem: Problem, P: np.ndarray | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x_ref, u_ref) of each of n samples: at its own parameters P, or the problem's constant ones."""
+    if problem.n_p:
+        refs = [problem.reference_at(p) for p in P]
+        return np.array([r[0] for r in refs]), np.array([r[1] for r in refs])
+    return np.tile(problem.x_ref, (n, 1)), np.tile(problem.u_ref, (n, 1))
+
+
 def tail_cost_terms(problem: Problem, data: Dataset, split: str) -> tuple[np.ndarray, np.ndarray]:
     """What the controller's tail cost needs of a state label: each sample's reference state
-    (its parameters' for a problem with parameters) and the per-stage weights (Q, P last), so
-    that cost(y) = sum_j (y_j - ref)' W_j (y_j - ref) is the objective's term of a tail y."""
+    and the per-stage weights (Q, P last), so that cost(y) = sum_j (y_j - ref)' W_j (y_j - ref)
+    is the objective's term of a tail y."""
     _, tail, _, P = data.tails(split)
-    if problem.n_p:
-        refs = np.array([problem.reference_at(p)[0] for p in P])
-    else:
-        refs = np.broadcast_to(problem.x_ref, (len(tail), problem.nx))
     weights = np.stack([problem.Q] * (tail.shape[1] - 1) + [problem.P])
-    return np.ascontiguousarray(refs, dtype=float), weights
+    return sample_references(problem, P, len(tail))[0], weights
 
 
 def check_anchor(problem: Problem) -> None:
