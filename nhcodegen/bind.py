@@ -7,6 +7,15 @@ library that changed on disk can never be served by a module compiled from the o
 compiled module is cached in ``BUILD/_cffi``, or in the user cache when the build directory is
 read-only. The C functions are reached through the build's name (manifest ``name``, default
 ``nhmpc``) in one place, :class:`CApi`.
+
+The runtime (libnhmpc_runtime.a: the IPOPT adapter, the KKT solver, the MLP kernel) is not
+linked into each module but into a shared library beside it, named after the archive's content
+(``libnhmpc_runtime_<digest>.so``, also its soname): the dynamic linker loads one library per
+soname, so every module of a process whose runtime is the same shares one copy. That matters for
+the adapter's replacements of IPOPT's timers and option lookups: IPOPT binds its calls to them once,
+to the first copy loaded, and a copy answers only for the solves it runs (see nhmpc_ipopt.cpp). With
+one copy per module, every controller loaded after the first solved through IPOPT's own lookups and
+timers, 25-30 % slower per solve.
 """
 
 from __future__ import annotations
@@ -15,9 +24,11 @@ import hashlib
 import importlib.util
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import threading
 from pathlib import Path
@@ -31,8 +42,8 @@ from .files import content_digest, user_cache
 
 SUCCESS = (0, 1)  # NHMPC_OK, NHMPC_OK_ACCEPTABLE
 DEFAULT_NAME = "nhmpc"  # builds from before --name
-# Every cffi module links its own copy of the runtime (libnhmpc_runtime.a), so each has its own C-side solve
-# lock; MUMPS' global state is shared by all of them. One Python lock serialises the
+# Modules built from different runtimes have their own copies of it, so their own C-side solve
+# locks; MUMPS' global state is shared by all of them. One Python lock serialises the
 # solves of every controller loaded in this process (cffi releases the GIL meanwhile).
 _SOLVE_LOCK = threading.Lock()
 
@@ -136,6 +147,41 @@ def _files(build_dir: Path, name: str) -> dict[str, Path]:
             "cdef": build_dir / f"{name}_cdef.h", "header": build_dir / f"{name}.h", "main": build_dir / f"main_{name}"}
 
 
+# how a module links its runtime, in its name: a module cached by an nhcodegen that linked the
+# runtime into it is not served
+_LINKING = "runtime as a shared library\0"
+
+
+def _publish(built: Path, target: Path) -> None:
+    """Copy a compiled file into the cache atomically: another process may be looking for it."""
+    partial = target.parent / f".{target.name}.{os.getpid()}.partial"
+    shutil.copy2(built, partial)
+    os.replace(partial, target)
+
+
+def shared_runtime(archive: Path, cache: Path, libraries: list[str]) -> Path:
+    """The shared library of a runtime archive in ``cache`` (made once), its soname named after
+    the archive's content, so that the modules of one runtime share one copy in a process."""
+    soname = f"libnhmpc_runtime_{content_digest([archive])[:16]}.so"
+    target = cache / soname
+    if target.is_file():
+        return target
+    compiler = shlex.split(sysconfig.get_config_var("CC") or "cc")
+    work = Path(tempfile.mkdtemp(prefix="nhmpc-runtime-"))
+    try:
+        built = work / soname
+        proc = subprocess.run([*compiler, "-shared", "-o", str(built), f"-Wl,-soname,{soname}", "-Wl,--whole-archive",
+                               str(archive), "-Wl,--no-whole-archive", *(f"-l{lib}" for lib in libraries)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            first = (proc.stderr.strip().splitlines() or ["no message"])[0]
+            raise NhError(f"linking {archive} into a shared library failed ({first}); rebuild with nhcodegen build --force")
+        _publish(built, target)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return target
+
+
 def compile_module(build_dir: str | Path):
     """Compile (once) and import the cffi module of a build directory."""
     build_dir = Path(build_dir).resolve()
@@ -150,8 +196,8 @@ def compile_module(build_dir: str | Path):
         if not files[role].is_file():
             raise NhError(f"--build {build_dir}: {files[role].name} is missing; rebuild with nhcodegen build --force")
     wrapped = [files[r] for r in ("library", "runtime", "cdef", "header")] + [build_dir / "nhmpc_runtime.h"]
-    archives = [str(f) for f in (files["library"], files["runtime"]) if f.is_file()]
-    name = f"_{prefix}_{content_digest([f for f in wrapped if f.is_file()])[:16]}"
+    digest = hashlib.sha256((_LINKING + content_digest([f for f in wrapped if f.is_file()])).encode()).hexdigest()
+    name = f"_{prefix}_{digest[:16]}"
     if name in sys.modules:
         return sys.modules[name]
     cache = _module_cache(build_dir)
@@ -159,20 +205,21 @@ def compile_module(build_dir: str | Path):
     if so is None:
         import cffi
 
+        pure_c = man["ocp"].get("solver", "ipopt") != "ipopt"  # rti / sqp: no IPOPT, no C++
+        libraries = ["m"] if pure_c else ["ipopt", "stdc++", "m", "dl"]
+        objects = [str(files["library"])]
+        if files["runtime"].is_file():  # before IPOPT on the link line: IPOPT's calls bind to it
+            objects.append(str(shared_runtime(files["runtime"], cache, libraries)))
         ffi = cffi.FFI()
         ffi.cdef(files["cdef"].read_text())
-        pure_c = man["ocp"].get("solver", "ipopt") != "ipopt"  # rti / sqp: no IPOPT, no C++
         ffi.set_source(name, f'#include "{files["header"].name}"',
                        include_dirs=[str(build_dir), *([] if pure_c else ipopt_include_dirs())],
-                       extra_objects=archives, libraries=["m"] if pure_c else ["ipopt", "stdc++", "m"])
+                       extra_objects=objects, libraries=libraries, extra_link_args=["-Wl,-rpath,$ORIGIN"])
         work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
         try:
             built = Path(ffi.compile(tmpdir=str(work), verbose=False))
             so = cache / built.name
-            # atomic: another process may be globbing for the module right now
-            partial = cache / f".{built.name}.{os.getpid()}.partial"
-            shutil.copy2(built, partial)
-            os.replace(partial, so)
+            _publish(built, so)
         except Exception as exc:
             raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}; "
                           f"is {files['library'].name} intact? rebuild with nhcodegen build --force") from None

@@ -3,14 +3,18 @@
 import hashlib
 import json
 import math
+import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from conftest import REPO, run_cli
 from nhcodegen.bind import CController
+from test_naming import IPOPT_LOOKUPS
 
 
 def test_two_controllers_in_one_process(nh_build, short_build, pendulum):
@@ -26,6 +30,37 @@ def test_two_controllers_in_one_process(nh_build, short_build, pendulum):
         assert ia.objective == ia2.objective and ia.objective != ib.objective  # different controllers
         states, inputs = a.predicted()
         assert states.shape == (8 + 1 + 22, 4) and inputs.shape == (8, 1)
+
+
+LOAD_TWO_CONTROLLERS = """
+import sys
+import numpy as np
+from nhcodegen.bind import CController
+x = np.array(sys.argv[3:], dtype=float)
+with CController(sys.argv[1]) as first, CController(sys.argv[2]) as second:
+    print("solved", first(x)[1].success, second(x)[1].success)
+for line in open("/proc/self/maps"):
+    if "libnhmpc_runtime_" in line:
+        print("mapped", line.split()[-1])
+"""
+
+
+def test_controllers_in_one_process_share_the_runtime_ipopt_calls(nh_build, short_build, pendulum, tmp_path):
+    """Two controllers of different build directories load one copy of the runtime, and IPOPT's
+    timer and option-lookup calls are bound to it: the controller loaded second solves with the
+    adapter's replacements too (with a copy in each module, it solved through IPOPT's own)."""
+    env = {**os.environ, "LD_DEBUG": "bindings", "LD_DEBUG_OUTPUT": str(tmp_path / "ld")}
+    proc = subprocess.run([sys.executable, "-c", LOAD_TWO_CONTROLLERS, str(short_build), str(nh_build),
+                           *map(str, pendulum.x_init)], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "solved True True" in proc.stdout, proc.stdout
+    mapped = {line.split()[1] for line in proc.stdout.splitlines() if line.startswith("mapped ")}
+    assert len(mapped) == 1, mapped
+    runtime = Path(mapped.pop()).name
+    bindings = "".join(f.read_text(errors="replace") for f in tmp_path.glob("ld.*")).splitlines()
+    for symbol in ("_ZN5Ipopt7CpuTimeEv", "_ZN5Ipopt7SysTimeEv", *IPOPT_LOOKUPS):
+        bound = [line for line in bindings if f"`{symbol}'" in line and "libipopt" in line.split(" to ")[0]]
+        assert bound and all(runtime in line.split(" to ")[1] for line in bound), (symbol, bound)
 
 
 def test_close_is_deterministic_and_idempotent(short_build):
