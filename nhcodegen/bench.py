@@ -72,6 +72,44 @@ def interleaved(problem, controllers: dict[str, Any], steps: int) -> dict[str, d
                 "iters": np.array(iters[n]), "cost": cost[n], "feasible": alive[n], "steps": len(times[n])} for n in names}
 
 
+def shadowed(problem, controllers: dict[str, Any], leader: str, steps: int) -> dict[str, dict[str, np.ndarray]]:
+    """The closed loop of ``controllers[leader]``, every other controller solving at the leader's
+    state at each step too (who goes first rotating): different NLPs timed at the same states."""
+    plant = problem.plant()
+    names = list(controllers)
+    rec = {n: {"ms": [], "iters": [], "ok": []} for n in names}
+    for c in controllers.values():
+        c.reset()
+    x = problem.x_init.copy()
+    for t in range(steps):
+        u_leader = None
+        for n in names[t % len(names):] + names[:t % len(names)]:
+            u, info = controllers[n](x)
+            rec[n]["ms"].append(info.solve_time * 1e3)
+            rec[n]["iters"].append(info.iterations)
+            rec[n]["ok"].append(info.success)
+            if n == leader:
+                u_leader, leader_ok = u, info.success
+        if not leader_ok:
+            break
+        x = plant(x, u_leader)
+    return {n: {k: np.array(v) for k, v in r.items()} for n, r in rec.items()}
+
+
+def network_ceiling(runs: dict[str, dict[str, np.ndarray]], nh: str, baseline: str, free: str) -> dict[str, Any]:
+    """Per IPOPT iteration, the medians of the solves after the first that succeeded, at the nh's
+    states: the nh, the baseline, and ``free`` (the short controller: the nh's M stages, variables
+    and rows without the network), so baseline / free is what any network could reach per iteration."""
+    per = {}
+    for n in (nh, baseline, free):
+        r = runs[n]
+        ok = r["ok"][1:]
+        per[n] = float(np.median(r["ms"][1:][ok] / np.maximum(r["iters"][1:][ok], 1))) if ok.any() else float("nan")
+    return {"steps": int(len(runs[nh]["ms"])), "per_iteration_ms": per,
+            "baseline_over_nh": per[baseline] / per[nh], "baseline_over_free": per[baseline] / per[free],
+            "network_terms_per_iteration_ms": per[nh] - per[free]}
+
+
 def ipopt_floor(run: dict[str, Any]) -> dict[str, Any]:
     """What a C solve costs with the generated functions at zero cost: per step, the solve
     time minus the time inside the NLP callbacks (same adapter, same iterations, same run).
@@ -216,6 +254,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
     nh_dir, base_dir = out_dir / f"{problem.name}_nh_{M}_{N - M}", out_dir / f"{problem.name}_baseline_{N}"
     build(nh_settings, nh_dir)
     build(BuildSettings("baseline", N, 0, problem_ref, None), base_dir)
+    short_dir = out_dir / f"{problem.name}_short_{M}"
+    build(BuildSettings("short", M, 0, problem_ref, None), short_dir)
     default_dirs = {}
     if DEFAULT_KEY:
         default_dirs[DEFAULT_KEY] = out_dir / f"{problem.name}_{DEFAULT_CONTROLLER}_{M}_{N - M}"
@@ -242,6 +282,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
         "c_nh_tol6": (nh_dir, {"tol": 1e-6}),
         # the tail-bound rows in every solve (lazy_tail_rows 0: before the lazy tail bounds)
         "c_nh_rows": (nh_dir, {"lazy_tail_rows": 0}),
+        # the nh's NLP without its network, solved at the nh's states only (network_ceiling)
+        "c_short": (short_dir, {}),
         **{f"c_{key}": (d, {}) for key, d in sqp_dirs.items()},
         **{key: (d, {}) for key, d in default_dirs.items()},
     }
@@ -277,6 +319,8 @@ def bench(out_dir: str | Path = "build/bench", steps: int = 250, full: bool = Fa
                                                       "cost": r["cost"], "feasible": r["feasible"], "steps": r["steps"],
                                                       "measured_against": fast if n == slow else slow})
             result["ratios"][f"{slow}_over_{fast}"] = _ratio(runs[slow]["ms"], runs[fast]["ms"])
+        trio = {n: controllers[n] for n in ("c_nh", "c_baseline", "c_short")}
+        result["network_ceiling"] = network_ceiling(shadowed(problem, trio, "c_nh", steps), "c_nh", "c_baseline", "c_short")
     finally:
         for c in controllers.values():
             if isinstance(c, CController):
@@ -360,6 +404,13 @@ def format_table(r: dict[str, Any]) -> str:
     lines.append("(max>0: the largest solve after the cold first one; IPOPT floor: the solve time minus the time in the "
                  "generated functions, i.e. the solve with free functions; by iterations: the median solve of the steps after the "
                  "first with that many IPOPT iterations (how many steps))")
+    if r.get("network_ceiling"):
+        c = r["network_ceiling"]
+        per = c["per_iteration_ms"]
+        lines.append(f"network at zero cost (c_short, the nh's {h['M']} stages without the network, and c_baseline, both solved at "
+                     f"c_nh's states, {c['steps']} steps): per IPOPT iteration c_baseline / c_nh {c['baseline_over_nh']:.2f}x, "
+                     f"c_baseline / c_short {c['baseline_over_free']:.2f}x (what any network could reach at equal iterations); "
+                     f"the network's terms {c['network_terms_per_iteration_ms']:.3f} of c_nh's {per['c_nh']:.3f} ms per iteration")
     lines += ["", "ratios (median of per-step ratios, same run):"]
     lines += [f"  {k:<38}{v:>7.2f}x" for k, v in r["ratios"].items()]
     if r.get("instructions"):

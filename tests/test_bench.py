@@ -44,6 +44,12 @@ def test_bench_json_is_well_formed(tmp_path):
     assert set(r["datagen"]) == {"c", "python"} and r["training"]["epochs"] == 2
     assert all(d["samples"] == 40 and d["projected"] and d["seconds"] > 0 for d in r["datagen"].values())
     assert r["build_from_scratch_s"] > 0 and r["machine"]["cores"] >= 1
+    # the network at zero cost: the short controller and the baseline solved at the nh's 15 states
+    ceiling = r["network_ceiling"]
+    per = ceiling["per_iteration_ms"]
+    assert ceiling["steps"] == 15 and set(per) == {"c_nh", "c_baseline", "c_short"} and all(v > 0 for v in per.values())
+    assert ceiling["baseline_over_free"] == per["c_baseline"] / per["c_short"]
+    assert ceiling["network_terms_per_iteration_ms"] == per["c_nh"] - per["c_short"]
     # instructions per warm solve (callgrind): every C build, the pure-C solvers far below IPOPT's
     ins = r["instructions"]
     assert ins["steps"] == 15 and set(ins["per_warm_solve"]) == {"c_nh", "c_baseline", "c_nh_rti", "c_baseline_rti",
@@ -61,6 +67,7 @@ def test_bench_json_is_well_formed(tmp_path):
     row = next(line for line in format_table(r).splitlines() if line.startswith("c_nh_rti "))
     assert row.split()[5] == "-"
     assert "c_baseline_rti_over_c_nh_rti" in format_table(r).split("instructions per warm solve")[1]
+    assert f"c_baseline / c_short {ceiling['baseline_over_free']:.2f}x" in format_table(r)
     text = run_cli("bench", "--steps", 0).stderr
     assert "--steps 0" in text
     one = run_cli("bench", "--steps", 1, "--instructions", "-o", tmp_path / "one")
