@@ -159,11 +159,16 @@ def _publish(built: Path, target: Path) -> None:
     os.replace(partial, target)
 
 
+def runtime_library_path(archive: Path, cache: Path) -> Path:
+    """Where the shared library of a runtime archive goes in ``cache`` (also its soname)."""
+    return cache / f"libnhmpc_runtime_{content_digest([archive])[:16]}.so"
+
+
 def shared_runtime(archive: Path, cache: Path, libraries: list[str]) -> Path:
     """The shared library of a runtime archive in ``cache`` (made once), its soname named after
     the archive's content, so that the modules of one runtime share one copy in a process."""
-    soname = f"libnhmpc_runtime_{content_digest([archive])[:16]}.so"
-    target = cache / soname
+    target = runtime_library_path(archive, cache)
+    soname = target.name
     if target.is_file():
         return target
     compiler = shlex.split(sysconfig.get_config_var("CC") or "cc")
@@ -230,7 +235,9 @@ def compile_module(build_dir: str | Path):
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     except ImportError as exc:
-        so.unlink(missing_ok=True)  # a module that cannot load is no cache entry
+        so.unlink(missing_ok=True)  # a module that cannot load is no cache entry, nor is its runtime
+        if files["runtime"].is_file():
+            runtime_library_path(files["runtime"], cache).unlink(missing_ok=True)
         raise NhError(f"--build {build_dir}: the compiled controller does not load ({str(exc).splitlines()[0]}); "
                       "rebuild with nhcodegen build --force") from None
     sys.modules[name] = module

@@ -221,6 +221,22 @@ def _copy(src, dst):
     return dst
 
 
+def test_a_damaged_runtime_library_in_the_module_cache_is_dropped(tmp_path, short_build):
+    """The shared runtime library beside a cached cffi module, damaged: a one-line error, neither
+    file kept, and the next run links both again."""
+    import shutil
+
+    build = tmp_path / "b"
+    shutil.copytree(short_build, build)  # with its _cffi cache: the module and its runtime library
+    runtime = list((build / "_cffi").glob("libnhmpc_runtime_*.so"))
+    assert len(runtime) == 1, list((build / "_cffi").iterdir())
+    runtime[0].write_bytes(b"not a shared library")
+    _one_line_error(run_cli("verify", build, "--steps", "3"), "does not load")
+    assert not list((build / "_cffi").glob("*.so")), "a module or runtime that cannot load stays in the cache"
+    assert run_cli("verify", build, "--steps", "3").returncode == 0
+    assert len(list((build / "_cffi").glob("libnhmpc_runtime_*.so"))) == 1
+
+
 def test_damaged_builds_are_refused_in_one_line(tmp_path, short_build):
     """Empty library under a manifest that agrees with it, another build's files under this
     manifest, a file name with '/' in the manifest: each a one-line error from verify."""
