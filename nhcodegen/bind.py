@@ -153,10 +153,33 @@ _LINKING = "runtime as a shared library\0"
 
 
 def _publish(built: Path, target: Path) -> None:
-    """Copy a compiled file into the cache atomically: another process may be looking for it."""
-    partial = target.parent / f".{target.name}.{os.getpid()}.partial"
-    shutil.copy2(built, partial)
-    os.replace(partial, target)
+    """Copy a compiled file into the cache atomically: another process (or thread) may be looking for it."""
+    partial = target.parent / f".{target.name}.{os.getpid()}.{threading.get_ident()}.partial"
+    try:
+        shutil.copy2(built, partial)
+        os.replace(partial, target)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise NhError(f"cannot write {target} ({exc.strerror or exc}); free space there or set XDG_CACHE_HOME "
+                      "to a writable directory") from None
+
+
+def _intact_elf(path: Path) -> bool:
+    """Whether a shared library is as long as its ELF header says: loading a truncated one is a
+    bus error, not an exception (a copy cut short by a full disk or a killed process)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+        size = path.stat().st_size
+    except OSError:
+        return False
+    if len(head) < 52 or head[:4] != b"\x7fELF" or head[4] not in (1, 2):
+        return False
+    order = "little" if head[5] == 1 else "big"
+    # e_shoff, e_shentsize, e_shnum: where the section headers end, the file's last part
+    fields = ((32, 36), (46, 48), (48, 50)) if head[4] == 1 else ((40, 48), (58, 60), (60, 62))
+    shoff, shentsize, shnum = (int.from_bytes(head[a:b], order) for a, b in fields)
+    return size >= shoff + shentsize * shnum
 
 
 def runtime_library_path(archive: Path, cache: Path) -> Path:
@@ -175,16 +198,71 @@ def shared_runtime(archive: Path, cache: Path, libraries: list[str]) -> Path:
     work = Path(tempfile.mkdtemp(prefix="nhmpc-runtime-"))
     try:
         built = work / soname
-        proc = subprocess.run([*compiler, "-shared", "-o", str(built), f"-Wl,-soname,{soname}", "-Wl,--whole-archive",
-                               str(archive), "-Wl,--no-whole-archive", *(f"-l{lib}" for lib in libraries)],
-                              capture_output=True, text=True)
+        try:
+            proc = subprocess.run([*compiler, "-shared", "-o", str(built), f"-Wl,-soname,{soname}", "-Wl,--whole-archive",
+                                   str(archive), "-Wl,--no-whole-archive", *(f"-l{lib}" for lib in libraries)],
+                                  capture_output=True, text=True)
+        except OSError as exc:
+            raise NhError(f"no C compiler to link the runtime ({compiler[0]}: {exc.strerror or exc}); "
+                          "install gcc (scripts/setup.sh does, as run.sh and test.sh call it)") from None
         if proc.returncode != 0:
-            first = (proc.stderr.strip().splitlines() or ["no message"])[0]
-            raise NhError(f"linking {archive} into a shared library failed ({first}); rebuild with nhcodegen build --force")
+            lines = proc.stderr.strip().splitlines() or ["no message"]
+            why = next((line for line in lines if "error" in line.lower()), lines[0])
+            raise NhError(f"linking {archive.name} into a shared library failed ({why.strip()}); "
+                          "rebuild with nhcodegen build --force")
         _publish(built, target)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return target
+
+
+class _CacheFault(Exception):
+    """A cached module or runtime library that cannot be linked or loaded (the message for the user)."""
+
+
+def _link_module(build_dir: Path, man: dict[str, Any], files: dict[str, Path], name: str, cache: Path) -> Path:
+    """The module's shared object in the cache, compiled (and its runtime library linked) if missing."""
+    so = next(iter(cache.glob(f"{name}*.so")), None)
+    if so is not None:
+        return so
+    import cffi
+
+    pure_c = man["ocp"].get("solver", "ipopt") != "ipopt"  # rti / sqp: no IPOPT, no C++
+    libraries = ["m"] if pure_c else ["ipopt", "stdc++", "m", "dl"]
+    objects = [str(files["library"])]
+    if files["runtime"].is_file():  # before IPOPT on the link line: IPOPT's calls bind to it
+        objects.append(str(shared_runtime(files["runtime"], cache, libraries)))
+    ffi = cffi.FFI()
+    ffi.cdef(files["cdef"].read_text())
+    ffi.set_source(name, f'#include "{files["header"].name}"',
+                   include_dirs=[str(build_dir), *([] if pure_c else ipopt_include_dirs())],
+                   extra_objects=objects, libraries=libraries, extra_link_args=["-Wl,-rpath,$ORIGIN"])
+    work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
+    try:
+        built = Path(ffi.compile(tmpdir=str(work), verbose=False))
+    except Exception as exc:
+        raise _CacheFault(f"compiling the cffi module of {build_dir} failed ({type(exc).__name__}); "
+                          f"is {files['library'].name} intact? rebuild with nhcodegen build --force") from None
+    else:
+        so = cache / built.name
+        _publish(built, so)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return so
+
+
+def _import(build_dir: Path, name: str, so: Path, runtime: Path | None):
+    for lib in (so, runtime):
+        if lib is not None and lib.is_file() and not _intact_elf(lib):
+            raise _CacheFault(f"--build {build_dir}: {lib.name} in the module cache is cut short; rebuild with nhcodegen build --force")
+    spec = importlib.util.spec_from_file_location(name, so)
+    try:  # an extension module is loaded (and its symbols resolved) by module_from_spec already
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    except ImportError as exc:
+        raise _CacheFault(f"--build {build_dir}: the compiled controller does not load ({str(exc).splitlines()[0]}); "
+                          "rebuild with nhcodegen build --force") from None
+    return module
 
 
 def compile_module(build_dir: str | Path):
@@ -206,40 +284,21 @@ def compile_module(build_dir: str | Path):
     if name in sys.modules:
         return sys.modules[name]
     cache = _module_cache(build_dir)
-    so = next(iter(cache.glob(f"{name}*.so")), None)
-    if so is None:
-        import cffi
-
-        pure_c = man["ocp"].get("solver", "ipopt") != "ipopt"  # rti / sqp: no IPOPT, no C++
-        libraries = ["m"] if pure_c else ["ipopt", "stdc++", "m", "dl"]
-        objects = [str(files["library"])]
-        if files["runtime"].is_file():  # before IPOPT on the link line: IPOPT's calls bind to it
-            objects.append(str(shared_runtime(files["runtime"], cache, libraries)))
-        ffi = cffi.FFI()
-        ffi.cdef(files["cdef"].read_text())
-        ffi.set_source(name, f'#include "{files["header"].name}"',
-                       include_dirs=[str(build_dir), *([] if pure_c else ipopt_include_dirs())],
-                       extra_objects=objects, libraries=libraries, extra_link_args=["-Wl,-rpath,$ORIGIN"])
-        work = Path(tempfile.mkdtemp(prefix="nhmpc-cffi-"))
+    runtime = runtime_library_path(files["runtime"], cache) if files["runtime"].is_file() else None
+    # A cached file may be damaged, or the runtime library removed by another process after a
+    # failure of its own: once, both are made again from the build; a second failure is the build's.
+    for attempt in (1, 2):
+        so = None
         try:
-            built = Path(ffi.compile(tmpdir=str(work), verbose=False))
-            so = cache / built.name
-            _publish(built, so)
-        except Exception as exc:
-            raise NhError(f"compiling the cffi module of {build_dir} failed: {str(exc).splitlines()[0]}; "
-                          f"is {files['library'].name} intact? rebuild with nhcodegen build --force") from None
-        finally:
-            shutil.rmtree(work, ignore_errors=True)
-    spec = importlib.util.spec_from_file_location(name, so)
-    try:  # an extension module is loaded (and its symbols resolved) by module_from_spec already
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    except ImportError as exc:
-        so.unlink(missing_ok=True)  # a module that cannot load is no cache entry, nor is its runtime
-        if files["runtime"].is_file():
-            runtime_library_path(files["runtime"], cache).unlink(missing_ok=True)
-        raise NhError(f"--build {build_dir}: the compiled controller does not load ({str(exc).splitlines()[0]}); "
-                      "rebuild with nhcodegen build --force") from None
+            so = _link_module(build_dir, man, files, name, cache)
+            module = _import(build_dir, name, so, runtime)
+            break
+        except _CacheFault as fault:
+            for stale in (so, runtime):  # a file that cannot load is no cache entry
+                if stale is not None:
+                    stale.unlink(missing_ok=True)
+            if attempt == 2:
+                raise NhError(str(fault)) from None
     sys.modules[name] = module
     return module
 

@@ -221,20 +221,26 @@ def _copy(src, dst):
     return dst
 
 
-def test_a_damaged_runtime_library_in_the_module_cache_is_dropped(tmp_path, short_build):
-    """The shared runtime library beside a cached cffi module, damaged: a one-line error, neither
-    file kept, and the next run links both again."""
+def test_damaged_files_in_the_module_cache_are_made_again(tmp_path, short_build):
+    """The cffi module cut short (a full disk, a killed copy: loading it would be a bus error) and
+    the shared runtime library beside it overwritten: the next run drops both, links them again
+    from the build, and the controller loads."""
     import shutil
+
+    from nhcodegen.bind import _intact_elf
 
     build = tmp_path / "b"
     shutil.copytree(short_build, build)  # with its _cffi cache: the module and its runtime library
     runtime = list((build / "_cffi").glob("libnhmpc_runtime_*.so"))
-    assert len(runtime) == 1, list((build / "_cffi").iterdir())
+    module = list((build / "_cffi").glob("_nhmpc_*.so"))
+    assert len(runtime) == 1 and len(module) == 1, list((build / "_cffi").iterdir())
     runtime[0].write_bytes(b"not a shared library")
-    _one_line_error(run_cli("verify", build, "--steps", "3"), "does not load")
-    assert not list((build / "_cffi").glob("*.so")), "a module or runtime that cannot load stays in the cache"
-    assert run_cli("verify", build, "--steps", "3").returncode == 0
-    assert len(list((build / "_cffi").glob("libnhmpc_runtime_*.so"))) == 1
+    with open(module[0], "r+b") as f:
+        f.truncate(8192)
+    proc = run_cli("verify", build, "--steps", "3")
+    assert proc.returncode == 0, proc.stderr
+    for lib in (*runtime, *module):
+        assert lib.is_file() and _intact_elf(lib), lib
 
 
 def test_damaged_builds_are_refused_in_one_line(tmp_path, short_build):

@@ -39,6 +39,7 @@ from nhcodegen.bind import CController
 x = np.array(sys.argv[3:], dtype=float)
 with CController(sys.argv[1]) as first, CController(sys.argv[2]) as second:
     print("solved", first(x)[1].success, second(x)[1].success)
+    print("modules", first.module.__file__, second.module.__file__)
 for line in open("/proc/self/maps"):
     if "libnhmpc_runtime_" in line:
         print("mapped", line.split()[-1])
@@ -61,6 +62,11 @@ def test_controllers_in_one_process_share_the_runtime_ipopt_calls(nh_build, shor
     for symbol in ("_ZN5Ipopt7CpuTimeEv", "_ZN5Ipopt7SysTimeEv", *IPOPT_LOOKUPS):
         bound = [line for line in bindings if f"`{symbol}'" in line and "libipopt" in line.split(" to ")[0]]
         assert bound and all(runtime in line.split(" to ")[1] for line in bound), (symbol, bound)
+    # and both controllers' solves run in that copy: each module's calls of the adapter bind to it
+    modules = next(line.split()[1:] for line in proc.stdout.splitlines() if line.startswith("modules "))
+    for module in modules:
+        calls = [line for line in bindings if "`nhmpc_ipopt_solve'" in line and module in line.split(" to ")[0]]
+        assert calls and all(runtime in line.split(" to ")[1] for line in calls), (module, calls)
 
 
 def test_close_is_deterministic_and_idempotent(short_build):
