@@ -542,10 +542,10 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise NhError(f"--workers {args.workers}: must be a positive integer")
     if args.max_wall_time is not None and not args.max_wall_time > 0:
         raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
-    from .options import COLD_GUESSES
+    from .options import BY_NAME as OPTIONS
 
-    if args.cold_starts is not None and not 1 <= args.cold_starts <= COLD_GUESSES:
-        raise NhError(f"--cold-starts {args.cold_starts}: must be an integer from 1 to {COLD_GUESSES}")
+    if args.cold_starts is not None and not OPTIONS["cold_starts"].accepts(args.cold_starts):
+        raise NhError(f"--cold-starts {args.cold_starts}: must be an {OPTIONS['cold_starts'].range_text()}")
     problem = load_problem(args.problem)
     from .parameters import parse_schedule
 

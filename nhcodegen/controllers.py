@@ -15,7 +15,7 @@ import numpy as np
 
 from .network import MLP
 from .ocp import OCP, project_x0, x0_outside_box
-from .options import defaults as option_defaults, ipopt_warm_start_options
+from .options import check as check_option, defaults as option_defaults, ipopt_warm_start_options
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 TIME_LIMIT_STATUSES = ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded")
@@ -76,6 +76,8 @@ class PythonMPC:
         self.ocp, self.problem = ocp, ocp.problem
         self.name = ocp.spec.controller
         self.warm_start = warm_start
+        if cold_starts is not None:
+            check_option("cold_starts", cold_starts)  # the C controller's own range
         self.cold_starts = int(option_defaults()["cold_starts"] if cold_starts is None else cold_starts)
         self.solver = ocp.nlpsol(expand=expand)
         self.warm_solver = (ocp.nlpsol(expand=expand, extra=ipopt_warm_start_options())

@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import NhError
 from . import variants
-from .options import COLD_GUESSES
+from .options import BY_NAME as OPTIONS
 from .simulate import BOUND_TOLERANCE, STABILISED_TOL, final_deviation, run_closed_loop
 
 STABLE_TOL = STABILISED_TOL  # stabilised: the final state within this of x_ref (simulate's one definition)
@@ -77,7 +77,7 @@ class ControllerSpec:
             if self.max_wall_time is not None and c.set_option("max_wall_time", self.max_wall_time) != 0:
                 raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
             if self.cold_starts is not None and c.set_option("cold_starts", self.cold_starts) != 0:
-                raise NhError(f"--cold-starts {self.cold_starts}: must be an integer from 1 to {COLD_GUESSES}")
+                raise NhError(f"--cold-starts {self.cold_starts}: must be an {OPTIONS['cold_starts'].range_text()}")
             return c
         from .controllers import PythonMPC
         from .models import controller_network
