@@ -211,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimism-weight", type=float, default=0.0,
                    help="state networks: weight of a penalty on a predicted tail cost below the label's (relative, squared); "
                         "0: the paper's MSE alone")
+    p.add_argument("--init", default=None, metavar="NET",
+                   help="start from this network's weights and standardisation (a fine-tune; its layer widths replace --hidden)")
+    p.add_argument("--closed-loop-weight", type=float, default=1.0,
+                   help="loss weight of the samples labelled on closed loops (scripts/dagger.py), against 1 for datagen's")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", default="models", help="output directory")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -571,7 +575,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except ValueError:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr, anchor=args.anchor,
-                     optimism_weight=args.optimism_weight)
+                     optimism_weight=args.optimism_weight, init=args.init, closed_loop_weight=args.closed_loop_weight)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
                    progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:

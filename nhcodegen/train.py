@@ -53,6 +53,13 @@ class TrainSpec:
     # squared). The controller's optimiser moves x_M to where the predicted tail is cheap, so an
     # optimistic error is the one it finds and follows (docs/robustness.md); 0 is the paper's MSE.
     optimism_weight: float = 0.0
+    # start from this network file's weights and standardisation instead of a random draw (its
+    # layer widths replace ``hidden``): a fine-tune, which keeps what the closed loop of the
+    # network it starts from does well where a new draw of the seed lottery would not
+    init: str | None = None
+    # loss weight of the samples labelled on closed loops (scripts/dagger.py adds them, with a
+    # negative chain id) against 1 for datagen's: where the controller actually goes
+    closed_loop_weight: float = 1.0
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
@@ -70,6 +77,9 @@ class TrainSpec:
         if self.optimism_weight and self.kind != "state":
             raise NhError(f"optimism weight: only for state networks (kind {self.kind}); train without --optimism-weight",
                           args_named=("optimism_weight",))
+        if not (self.closed_loop_weight > 0 and np.isfinite(self.closed_loop_weight)):
+            raise NhError(f"closed-loop weight {self.closed_loop_weight}: must be a finite number > 0",
+                          args_named=("closed_loop_weight",))
 
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -148,10 +158,49 @@ def _standardiser(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.where(std > 1e-8, std, 1.0)
 
 
+def closed_loop_sample_weights(data: Dataset, kind: str, split: str, weight: float) -> np.ndarray | None:
+    """Per sample of features_labels(split): ``weight`` for the samples labelled on closed loops
+    (chain id < 0: scripts/dagger.py), 1 for the others, scaled to a mean of 1; None at weight 1."""
+    if weight == 1.0:
+        return None
+    chain = data.arrays.get(f"{split}_chain")
+    closed = (chain < 0) if chain is not None else np.zeros(len(data.split(split)[0]), dtype=bool)
+    if kind != "imitation":  # the off-path samples follow the chains' (Dataset.tails), none from a closed loop
+        closed = np.concatenate([closed, np.zeros(len(data.tails(split)[0]) - len(closed), dtype=bool)])
+    if not closed.any():
+        raise NhError(f"closed-loop weight {weight}: the data set has no samples labelled on closed loops "
+                      "(scripts/dagger.py adds them); train without --closed-loop-weight", args_named=("closed_loop_weight",))
+    w = np.where(closed, weight, 1.0)
+    return w / w.mean()
+
+
+def initial_network(spec: TrainSpec, problem: Problem, n_in: int, n_out: int) -> MLP | None:
+    """The network a fine-tune starts from (spec.init), checked against the data it is to fit."""
+    if spec.init is None:
+        return None
+    from .network import load_network
+
+    net = load_network(spec.init)
+    if net.kind != spec.kind:
+        raise NhError(f"init {spec.init}: is a {net.kind!r} network, training makes a {spec.kind!r} one; "
+                      f"pass a {spec.kind} network or --kind {net.kind}", args_named=("init",))
+    digest = net.metadata.get("problem_digest")
+    if digest is not None and digest != problem.digest():
+        raise NhError(f"init {spec.init}: was trained for another problem than the data set's "
+                      f"({net.metadata.get('problem')!r}); pass a network of problem {problem.name!r}", args_named=("init",))
+    if (net.n_in, net.n_out) != (n_in, n_out):
+        raise NhError(f"init {spec.init}: maps {net.n_in} -> {net.n_out}, the data set's samples are {n_in} -> {n_out} "
+                      "(other horizons?); pass a network of the data set's horizons", args_named=("init",))
+    return net
+
+
 def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, progress=None,
-        tail_cost: tuple[np.ndarray, np.ndarray] | None = None) -> MLP:
+        tail_cost: tuple[np.ndarray, np.ndarray] | None = None, sample_weight: np.ndarray | None = None,
+        init: MLP | None = None) -> MLP:
     """Train one MLP; ``progress(epoch, loss)`` is called every few epochs. ``tail_cost``
-    (tail_cost_terms) is needed with spec.optimism_weight."""
+    (tail_cost_terms) is needed with spec.optimism_weight; ``sample_weight`` (mean 1) weighs
+    each sample's squared error; ``init`` (initial_network) is the network to start from
+    (its standardisation is kept)."""
     try:
         import torch
     except ImportError:
@@ -161,8 +210,11 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    in_mean, in_std = _standardiser(features)
-    out_mean, out_std = _standardiser(labels)
+    if init is not None:
+        in_mean, in_std, out_mean, out_std = init.in_mean, init.in_std, init.out_mean, init.out_std
+    else:
+        in_mean, in_std = _standardiser(features)
+        out_mean, out_std = _standardiser(labels)
     xs = torch.as_tensor((features - in_mean) / in_std, dtype=torch.float32)
     ys = torch.as_tensor((labels - out_mean) / out_std, dtype=torch.float32)
     layers: list[Any] = []
@@ -172,6 +224,12 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
         width = h
     layers.append(torch.nn.Linear(width, ys.shape[1]))
     model = torch.nn.Sequential(*layers)
+    if init is not None:
+        with torch.no_grad():
+            for linear, W, b in zip((m for m in model if isinstance(m, torch.nn.Linear)), init.weights, init.biases):
+                linear.weight.copy_(torch.as_tensor(W))
+                linear.bias.copy_(torch.as_tensor(b))
+    weights_t = None if sample_weight is None else torch.as_tensor(sample_weight, dtype=torch.float32)
     # fused: one kernel per step instead of a dozen foreach ops; the same Adam, ~25 % less
     # time per step for these small networks (the per-op overhead dominates)
     opt = torch.optim.Adam(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay, fused=True)
@@ -205,7 +263,10 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
             idx = perm[start:start + spec.batch_size]
             opt.zero_grad(set_to_none=True)
             pred = model(xs[idx])
-            loss = loss_fn(pred, ys[idx])
+            if weights_t is None:
+                loss = loss_fn(pred, ys[idx])
+            else:
+                loss = torch.mean(weights_t[idx] * torch.mean((pred - ys[idx]) ** 2, dim=1))
             if optimism is not None:
                 loss = loss + optimism(pred, idx)
             loss.backward()
@@ -330,7 +391,9 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
     x, y = features_labels(problem, data, spec.kind, "train")
     t0 = time.perf_counter()
     net = fit(x, y, spec, seed, progress,
-              tail_cost_terms(problem, data, "train") if spec.optimism_weight else None)
+              tail_cost_terms(problem, data, "train") if spec.optimism_weight else None,
+              closed_loop_sample_weights(data, spec.kind, "train", spec.closed_loop_weight),
+              initial_network(spec, problem, x.shape[1], y.shape[1]))
     anchor_shift = anchor_at_reference(net, problem) if spec.anchor else None
     if problem.n_p:  # what the controllers check a network's inputs against (as its saved metadata says)
         net.metadata["parameters"] = list(problem.parameters)
@@ -375,6 +438,11 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     problem = made_for
     if spec.anchor:  # refused before any seed is trained
         check_anchor(problem)
+    x, y = features_labels(problem, data, spec.kind, "train")
+    closed_loop_sample_weights(data, spec.kind, "train", spec.closed_loop_weight)
+    init = initial_network(spec, problem, x.shape[1], y.shape[1])
+    if init is not None:  # a fine-tune keeps the layer widths of the network it starts from
+        spec = dataclasses.replace(spec, hidden=tuple(W.shape[0] for W in init.weights[:-1]))
     out_dir = Path(out_dir)
     created = not out_dir.exists()
     ensure_writable_dir(out_dir, "-o")
@@ -402,11 +470,15 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     results.sort(key=lambda r: (rank_key(r["closed_loop"]), r["seed"]))
     kept = results[:keep]
     base = f"{problem.name}_{spec.kind}_{data.horizon}_{data.tail}"
+    # a fine-tune's result says what it started from: that network's digest and how it was made
+    provenance = {} if init is None else {"init_network": {
+        "path": str(spec.init), "digest": init.digest(),
+        **{k: init.metadata[k] for k in ("recipe", "train_command", "data_command", "init_network") if k in init.metadata}}}
     saved = []
     for rank, r in enumerate(kept):
         meta = network_metadata(problem, spec, r, horizon=data.horizon, tail=data.tail, gamma=data.meta["gamma"],
                                 data_hash=data.meta["content_hash"], data_command=data.meta.get("command"),
-                                train_command=command, seeds=seeds, keep=keep, rank=rank)
+                                train_command=command, seeds=seeds, keep=keep, rank=rank, **provenance)
         net = MLP(r["weights"], r["biases"], *r["scaling"], meta)
         path = net.save(out_dir / f"{base}_seed{r['seed']}.npz")
         saved.append(str(path))

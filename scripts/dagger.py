@@ -189,6 +189,7 @@ def rank_by_robustness(problem, problem_spec: str, controller: str, horizon: int
 def main(argv: list[str]) -> int:
     from nhcodegen.build import build
     from nhcodegen.codegen import BuildSettings
+    from nhcodegen.models import default_model
     from nhcodegen.network import load_network
     from nhcodegen.robustness import initial_parameters, initial_states
     from nhcodegen.train import TrainSpec, train
@@ -216,6 +217,11 @@ def main(argv: list[str]) -> int:
                          "starts stabilised, then the most feasible, then the lowest median J) instead of train's "
                          "nominal closed loop")
     ap.add_argument("--rank-seed", type=int, default=0, help="seed of --rank-starts' starts")
+    ap.add_argument("--finetune", action="store_true",
+                    help="each round trains from the round's closed-loop network (train --init) instead of new random draws")
+    ap.add_argument("--closed-loop-weight", type=float, default=1.0,
+                    help="loss weight of the closed-loop labels (all rounds') against 1 for the base data's (train --closed-loop-weight)")
+    ap.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (train --lr)")
     ap.add_argument("--val-fraction", type=float, default=0.1)
     ap.add_argument("--epochs", type=int, default=1500)
     ap.add_argument("--seeds", type=int, default=2)
@@ -286,7 +292,9 @@ def main(argv: list[str]) -> int:
                             "rounds_so_far": history}}
         data_path = out / f"data_round{rnd}.npz"
         savez_deterministic(data_path, {**arrays, "metadata": np.array(json.dumps(dmeta, sort_keys=True))})
-        spec = TrainSpec("state", args.epochs, tuple(int(h) for h in args.hidden.split(",")))
+        init = (model or str(default_model(problem, "state", M, T))) if args.finetune else None
+        spec = TrainSpec("state", args.epochs, tuple(int(h) for h in args.hidden.split(",")), lr=args.lr, init=init,
+                         closed_loop_weight=args.closed_loop_weight)
         keep = args.seeds if (args.sweep and problem.n_p) or args.rank_starts else 1
         rep = train(data_path, spec, seeds=args.seeds, keep=keep, out_dir=out / f"models_round{rnd}", workers=args.workers,
                     progress=False, first_seed=args.first_seed,

@@ -207,3 +207,75 @@ def test_optimism_weight_refused_where_it_cannot_act(spec, fragment):
 
     with pytest.raises(NhError, match=fragment):
         spec.check()
+
+
+def _train_one(data_path, spec, out_dir):
+    from nhcodegen.train import train
+
+    return train(data_path, spec, seeds=1, keep=1, out_dir=out_dir, workers=1, progress=False)
+
+
+def test_fine_tune_starts_from_the_given_network(small_dataset, tmp_path):
+    """train --init NET: at a vanishing learning rate the result is NET itself (its weights, its
+    standardisation and its layer widths, whatever --hidden says), and its metadata names NET by
+    digest and carries how NET was made."""
+    from nhcodegen.models import default_model
+    from nhcodegen.problem import load_problem
+
+    shipped = default_model(load_problem("pendulum"), "state", 8, 22)
+    init = load_network(shipped)
+    report = _train_one(small_dataset, TrainSpec("state", epochs=1, hidden=(5,), lr=1e-12, init=str(shipped)), tmp_path / "m")
+    net = load_network(report["best"])
+    assert [W.shape for W in net.weights] == [W.shape for W in init.weights]
+    for a, b in zip(net.weights + net.biases, init.weights + init.biases):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    for name in ("in_mean", "in_std", "out_mean", "out_std"):
+        assert np.array_equal(getattr(net, name), getattr(init, name))
+    assert net.metadata["training"]["hidden"] == [32, 32, 32]
+    assert net.metadata["init_network"]["digest"] == init.digest()
+    assert net.metadata["init_network"]["recipe"] == init.metadata["recipe"]
+
+
+@pytest.mark.parametrize("init, fragment", [
+    (("pendulum", "cost", 8, 22), "is a 'cost' network, training makes a 'state' one"),
+    (("planar_quadrotor", "state", 6, 14), "was trained for another problem"),
+])
+def test_fine_tune_refuses_a_network_that_does_not_fit_the_data(small_dataset, tmp_path, init, fragment):
+    from nhcodegen.errors import NhError
+    from nhcodegen.models import SHIPPED
+    from importlib import resources
+
+    path = str(resources.files("nhcodegen.data").joinpath(SHIPPED[init]))
+    with pytest.raises(NhError, match=fragment):
+        _train_one(small_dataset, TrainSpec("state", epochs=1, init=path), tmp_path / "m")
+    assert not (tmp_path / "m").exists()
+
+
+def test_closed_loop_weight_fits_the_closed_loop_samples_closer(small_dataset, pendulum):
+    """--closed-loop-weight W: the samples a closed loop labelled (chain id < 0) weigh W in the loss;
+    the same seed and epochs then fit them closer than at W = 1, and the others less close. A data
+    set without any is refused."""
+    from nhcodegen.dataset import load_dataset
+    from nhcodegen.errors import NhError
+    from nhcodegen.train import closed_loop_sample_weights, features_labels
+
+    data = load_dataset(small_dataset)
+    with pytest.raises(NhError, match="no samples labelled on closed loops"):
+        closed_loop_sample_weights(data, "state", "train", 3.0)
+    assert closed_loop_sample_weights(data, "state", "train", 1.0) is None
+    chain = data.arrays["train_chain"].copy()
+    marked = chain % 4 == 0  # a quarter of the chains, as if a closed loop had labelled them
+    chain[marked] = -1
+    data.arrays["train_chain"] = chain
+    x, y = features_labels(pendulum, data, "state", "train")
+    sel = np.r_[marked, np.zeros(len(x) - len(chain), dtype=bool)]  # the off-path samples follow the chains'
+    w = closed_loop_sample_weights(data, "state", "train", 30.0)
+    assert w.shape == (len(x),) and np.isclose(w.mean(), 1.0) and np.allclose(w[sel] / w[~sel][0], 30.0)
+    err = {}
+    for weight, sample_weight in ((1.0, None), (30.0, w)):
+        net = fit(x, y, TrainSpec("state", epochs=400, hidden=(8,), lr=1e-2), 0, sample_weight=sample_weight)
+        sq = np.mean(((net(x) - y) / net.out_std) ** 2, axis=1)  # the loss's units
+        err[weight] = (float(sq[sel].mean()), float(sq[~sel].mean()))
+    print("MSE on the closed-loop samples and on the others, at weight 1 and 30:", err)
+    # the network is too small for these data: the weight moves its fit towards the closed-loop samples
+    assert err[30.0][0] < 0.9 * err[1.0][0] and err[30.0][1] > err[1.0][1]
