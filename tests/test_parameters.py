@@ -255,6 +255,28 @@ def test_c_set_parameters_validated_and_mid_run_change_equals_python(quad_nh):
     assert r["parameter_schedule"] and r["parameter_schedule"][0]["time"] == pytest.approx(15 * quad.ts) and r["passed"]
 
 
+def test_fine_tune_of_a_network_over_parameters(quad_nh):
+    """train --init on the 2-input quadrotor with parameters (inputs x_M and p, a hover thrust off
+    zero): at a vanishing learning rate the fine-tune is the network it started from, and a
+    --closed-loop-weight on data without closed-loop labels is refused before any training."""
+    from nhcodegen.network import load_network
+    from nhcodegen.train import TrainSpec, train
+
+    quad, work, report = quad_nh
+    init = load_network(report["best"])
+    assert init.n_in == quad.nx + quad.n_p
+    tuned = train(work / "q.npz", TrainSpec("state", epochs=1, lr=1e-12, init=report["best"]), seeds=1, keep=1,
+                  out_dir=work / "tuned", workers=1, progress=False)
+    net = load_network(tuned["best"])
+    for a, b in zip(net.weights + net.biases, init.weights + init.biases):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    assert net.metadata["init_network"]["digest"] == init.digest() and net.metadata["training"]["hidden"] == [16, 16]
+    with pytest.raises(NhError, match="no samples labelled on closed loops"):
+        train(work / "q.npz", TrainSpec("state", epochs=1, init=report["best"], closed_loop_weight=3.0), seeds=1, keep=1,
+              out_dir=work / "refused", workers=1, progress=False)
+    assert not (work / "refused").exists()
+
+
 def test_closed_loop_follows_the_schedule_on_both_backends(quad_nh):
     """The altitude setpoint steps from 1.0 to 1.4 m: both backends move the quadrotor up, and the
     cost is taken against the reference in force."""
