@@ -438,6 +438,8 @@ def train(data_path: str | Path, spec: TrainSpec, *, seeds: int, keep: int, out_
     problem = made_for
     if spec.anchor:  # refused before any seed is trained
         check_anchor(problem)
+    # a weight without closed-loop samples, or an init that does not fit the data: refused here,
+    # before any worker starts (each worker loads both again for its own fit)
     x, y = features_labels(problem, data, spec.kind, "train")
     closed_loop_sample_weights(data, spec.kind, "train", spec.closed_loop_weight)
     init = initial_network(spec, problem, x.shape[1], y.shape[1])

@@ -219,9 +219,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--rank-seed", type=int, default=0, help="seed of --rank-starts' starts")
     ap.add_argument("--finetune", action="store_true",
                     help="each round trains from the round's closed-loop network (train --init) instead of new random draws")
-    ap.add_argument("--closed-loop-weight", type=float, default=1.0,
+    ap.add_argument("--closed-loop-weight", type=float, default=TrainSpec.closed_loop_weight,
                     help="loss weight of the closed-loop labels (all rounds') against 1 for the base data's (train --closed-loop-weight)")
-    ap.add_argument("--lr", type=float, default=3e-3, help="initial Adam learning rate (train --lr)")
+    ap.add_argument("--lr", type=float, default=TrainSpec.lr, help="initial Adam learning rate (train --lr)")
     ap.add_argument("--val-fraction", type=float, default=0.1)
     ap.add_argument("--epochs", type=int, default=1500)
     ap.add_argument("--seeds", type=int, default=2)
