@@ -21,7 +21,9 @@ class NhError(Exception):
 
         text = str(self)
         for name in self.args_named:
-            text = re.sub(rf"(?<![\w-]){re.escape(name)}\b", "--" + name.replace("_", "-"), text, count=1)
+            # the message may spell a multi-word argument as words ("closed-loop weight 3.0: ...")
+            spelled = r"[ _-]".join(re.escape(word) for word in name.split("_"))
+            text = re.sub(rf"(?<![\w-]){spelled}\b", "--" + name.replace("_", "-"), text, count=1)
         return text
 
 

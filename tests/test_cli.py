@@ -71,5 +71,8 @@ def test_library_errors_speak_the_library_and_the_cli_maps_them_to_flags():
         OCPSpec("nh", 8, 0)
     assert str(err.value).startswith("tail 0:") and "--" not in str(err.value)
     assert err.value.as_flags().startswith("--tail 0:")
+    # a multi-word argument worded as words in the message is its flag too
+    words = NhError("closed-loop weight 0.0: must be a finite number > 0", args_named=("closed_loop_weight",))
+    assert words.as_flags() == "--closed-loop-weight 0.0: must be a finite number > 0"
     proc = run_cli("build", "--controller", "short", "--horizon", 8, "--tail", 3, "-o", "unused")
     assert proc.returncode == 1 and "error: --tail 3: the short controller has no network stages" in proc.stderr
