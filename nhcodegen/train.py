@@ -60,6 +60,11 @@ class TrainSpec:
     # loss weight of the samples labelled on closed loops (scripts/dagger.py adds them, with a
     # negative chain id) against 1 for datagen's: where the controller actually goes
     closed_loop_weight: float = 1.0
+    # with ``init``: weight of a term that keeps the network's outputs at the init's own on every
+    # training sample (its squared difference, standardised) beside the labels' error. The labels
+    # then move the network only where they disagree with it strongly enough; elsewhere its
+    # closed loop, and the solvers' behaviour along it, stay the init's (docs/robustness.md)
+    hold_init: float = 0.0
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
@@ -80,6 +85,11 @@ class TrainSpec:
         if not (self.closed_loop_weight > 0 and np.isfinite(self.closed_loop_weight)):
             raise NhError(f"closed-loop weight {self.closed_loop_weight}: must be a finite number > 0",
                           args_named=("closed_loop_weight",))
+        if not (self.hold_init >= 0 and np.isfinite(self.hold_init)):
+            raise NhError(f"hold init {self.hold_init}: must be a finite number >= 0", args_named=("hold_init",))
+        if self.hold_init and self.init is None:
+            raise NhError("hold init: needs a network to hold to; pass --init NET or drop --hold-init",
+                          args_named=("hold_init",))
 
 
 def features_labels(problem: Problem, data: Dataset, kind: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -230,6 +240,8 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
                 linear.weight.copy_(torch.as_tensor(W))
                 linear.bias.copy_(torch.as_tensor(b))
     weights_t = None if sample_weight is None else torch.as_tensor(sample_weight, dtype=torch.float32)
+    # the init's own outputs, standardised as the labels are: what spec.hold_init holds to
+    held = torch.as_tensor((init(features) - out_mean) / out_std, dtype=torch.float32) if spec.hold_init else None
     # fused: one kernel per step instead of a dozen foreach ops; the same Adam, ~25 % less
     # time per step for these small networks (the per-op overhead dominates)
     opt = torch.optim.Adam(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay, fused=True)
@@ -269,6 +281,8 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
                 loss = torch.mean(weights_t[idx] * torch.mean((pred - ys[idx]) ** 2, dim=1))
             if optimism is not None:
                 loss = loss + optimism(pred, idx)
+            if held is not None:
+                loss = loss + spec.hold_init * loss_fn(pred, held[idx])
             loss.backward()
             opt.step()
             total += loss.detach() * len(idx)

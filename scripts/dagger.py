@@ -221,6 +221,8 @@ def main(argv: list[str]) -> int:
                     help="each round trains from the round's closed-loop network (train --init) instead of new random draws")
     ap.add_argument("--closed-loop-weight", type=float, default=TrainSpec.closed_loop_weight,
                     help="loss weight of the closed-loop labels (all rounds') against 1 for the base data's (train --closed-loop-weight)")
+    ap.add_argument("--hold-init", type=float, default=TrainSpec.hold_init,
+                    help="with --finetune: weight holding the outputs at the round's closed-loop network's own (train --hold-init)")
     ap.add_argument("--lr", type=float, default=TrainSpec.lr, help="initial Adam learning rate (train --lr)")
     ap.add_argument("--val-fraction", type=float, default=0.1)
     ap.add_argument("--epochs", type=int, default=1500)
@@ -232,6 +234,8 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.sweep and args.rank_starts:
         ap.error("--sweep and --rank-starts both rank the seeds: give one")
+    if args.hold_init and not args.finetune:
+        ap.error("--hold-init holds a fine-tune to the network it starts from: add --finetune or drop --hold-init")
     command = "python scripts/dagger.py " + " ".join(shlex.quote(a) for a in argv)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -294,7 +298,7 @@ def main(argv: list[str]) -> int:
         savez_deterministic(data_path, {**arrays, "metadata": np.array(json.dumps(dmeta, sort_keys=True))})
         init = (model or str(default_model(problem, "state", M, T))) if args.finetune else None
         spec = TrainSpec("state", args.epochs, tuple(int(h) for h in args.hidden.split(",")), lr=args.lr, init=init,
-                         closed_loop_weight=args.closed_loop_weight)
+                         closed_loop_weight=args.closed_loop_weight, hold_init=args.hold_init)
         keep = args.seeds if (args.sweep and problem.n_p) or args.rank_starts else 1
         rep = train(data_path, spec, seeds=args.seeds, keep=keep, out_dir=out / f"models_round{rnd}", workers=args.workers,
                     progress=False, first_seed=args.first_seed,

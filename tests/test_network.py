@@ -251,6 +251,33 @@ def test_fine_tune_refuses_a_network_that_does_not_fit_the_data(small_dataset, t
     assert not (tmp_path / "m").exists()
 
 
+def test_hold_init_keeps_a_fine_tune_near_the_network_it_starts_from(small_dataset, pendulum, tmp_path):
+    """--hold-init W: beside the labels' error, the outputs are held at the init network's own. From a
+    briefly trained init, the same fine-tune then ends closer to the init and farther from the labels
+    than without the hold; a hold without an init, or a negative one, is refused."""
+    from nhcodegen.dataset import load_dataset
+    from nhcodegen.errors import NhError
+    from nhcodegen.train import features_labels
+
+    x, y = features_labels(pendulum, load_dataset(small_dataset), "state", "train")
+    init = fit(x, y, TrainSpec("state", epochs=3, hidden=(8,), lr=1e-2), 0)
+    init_path = str(init.save(tmp_path / "init.npz"))
+    start = init(x)
+    moved, label_error = {}, {}
+    for hold in (0.0, 30.0):
+        spec = TrainSpec("state", epochs=40, hidden=(8,), lr=1e-2, init=init_path, hold_init=hold)
+        spec.check()
+        net = fit(x, y, spec, 0, init=init)
+        moved[hold] = float(np.mean(((net(x) - start) / init.out_std) ** 2))
+        label_error[hold] = float(np.mean(((net(x) - y) / init.out_std) ** 2))
+    print("moved from the init, error against the labels (hold 0, hold 30):", moved, label_error)
+    assert moved[0.0] > 0.0 and moved[30.0] < 0.5 * moved[0.0] and label_error[30.0] > label_error[0.0]
+    with pytest.raises(NhError, match="needs a network to hold to"):
+        TrainSpec("state", hold_init=1.0).check()
+    with pytest.raises(NhError, match="must be a finite number >= 0"):
+        TrainSpec("state", init=init_path, hold_init=-1.0).check()
+
+
 def test_closed_loop_weight_fits_the_closed_loop_samples_closer(small_dataset, pendulum):
     """--closed-loop-weight W: the samples a closed loop labelled (chain id < 0) weigh W in the loss;
     the same seed and epochs then fit them closer than at W = 1, and the others less close. A data
