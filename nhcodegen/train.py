@@ -241,6 +241,9 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
                 linear.bias.copy_(torch.as_tensor(b))
     weights_t = None if sample_weight is None else torch.as_tensor(sample_weight, dtype=torch.float32)
     # the init's own outputs, standardised as the labels are: what spec.hold_init holds to
+    if spec.hold_init and init is None:
+        raise NhError("hold init: needs the network to hold to; pass init (initial_network) or hold_init 0",
+                      args_named=("hold_init",))
     held = torch.as_tensor((init(features) - out_mean) / out_std, dtype=torch.float32) if spec.hold_init else None
     # fused: one kernel per step instead of a dozen foreach ops; the same Adam, ~25 % less
     # time per step for these small networks (the per-op overhead dominates)

@@ -274,6 +274,8 @@ def test_hold_init_keeps_a_fine_tune_near_the_network_it_starts_from(small_datas
     assert moved[0.0] > 0.0 and moved[30.0] < 0.5 * moved[0.0] and label_error[30.0] > label_error[0.0]
     with pytest.raises(NhError, match="needs a network to hold to"):
         TrainSpec("state", hold_init=1.0).check()
+    with pytest.raises(NhError, match="needs the network to hold to"):
+        fit(x, y, TrainSpec("state", epochs=1, hidden=(8,), init=init_path, hold_init=1.0), 0)
     with pytest.raises(NhError, match="must be a finite number >= 0"):
         TrainSpec("state", init=init_path, hold_init=-1.0).check()
 
