@@ -289,28 +289,45 @@ def _loop(problem, c, steps):
     return interleaved(problem, {"c": c}, steps)["c"]
 
 
-@pytest.mark.parametrize("narrow", [False, True])
-def test_lazy_tail_bounds_same_closed_loop(nh_hard_build, tmp_path, narrow):
-    """Lazy tail bounds (the default) against the rows in every solve: the same closed loop, where the
-    bounds never bind (the swing-up) and where they do (a track of |p| <= 1.2: without them the plant
-    leaves the box, so the fallback to the rows must happen)."""
+def test_lazy_tail_bounds_same_closed_loop(nh_hard_build):
+    """Lazy tail bounds (the default) against the rows in every solve: the same closed loop where the
+    bounds never bind (the swing-up)."""
     from nhcodegen.problem import load_problem
 
-    build_dir, problem = nh_hard_build, load_problem("pendulum")
-    if narrow:
-        from conftest import narrow_track
-
-        model, network = narrow_track(tmp_path)
-        build_dir = tmp_path / "nh_narrow"
-        run_cli("build", "--problem", model, "--controller", "nh", "--horizon", 8, "--tail", 22, "--model", network,
-                "-o", build_dir, check=True)
-        problem = load_problem(str(model))
-    steps = 60
-    with CController(build_dir) as lazy, CController(build_dir) as rows:
+    problem, steps = load_problem("pendulum"), 60
+    with CController(nh_hard_build) as lazy, CController(nh_hard_build) as rows:
         assert rows.set_lazy_tail_rows(False) == 0
         a, b = _loop(problem, lazy, steps), _loop(problem, rows, steps)
     assert a["feasible"] and b["feasible"] and a["steps"] == b["steps"] == steps
     assert abs(a["cost"] - b["cost"]) <= 1e-6 * b["cost"], (a["cost"], b["cost"])
+
+
+def test_lazy_tail_bounds_fall_back_to_the_rows_where_they_bind(tmp_path):
+    """On a track of |p| <= 1.2 the predicted tails leave the box: every plan a lazy solve accepts
+    keeps its tail in the box, and at some steps on its bound (the fallback to the rows acted). The
+    loop with the rows in every solve holds the bounds too, but it may follow another local solution
+    (with the shipped network its tails stay on the bound for the 60 steps, J 476 against 105)."""
+    from conftest import narrow_track
+    from nhcodegen.problem import load_problem
+
+    model, network = narrow_track(tmp_path)
+    build_dir = tmp_path / "nh_narrow"
+    run_cli("build", "--problem", model, "--controller", "nh", "--horizon", 8, "--tail", 22, "--model", network,
+            "-o", build_dir, check=True)
+    problem = load_problem(str(model))
+    plant, tol = problem.step_function(), 1e-6 * max(1.0, float(problem.x_ub[0]))
+    for lazy in (True, False):
+        with CController(build_dir) as c:
+            assert c.set_lazy_tail_rows(lazy) == 0
+            M, x, on_bound = c.api.const("M"), problem.x_init, 0
+            for _ in range(60):
+                u, info = c(x)
+                assert info.success, (lazy, info.status)
+                tail = c.predicted()[0][M + 1:]
+                assert np.all(tail >= problem.x_lb - tol) and np.all(tail <= problem.x_ub + tol), lazy
+                on_bound += bool(np.any(np.abs(tail[:, 0]) >= problem.x_ub[0] - tol))
+                x = np.asarray(plant(x, u)).reshape(-1)
+        assert on_bound > 0, lazy
 
 
 def test_lazy_tail_bounds_only_with_tail_rows(short_build):
@@ -431,7 +448,8 @@ COLD_SEED = 0  # the robustness starts of seed 0; start 30 is one where the cold
 def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum):
     """cold_starts 4: the first solve tries the rolled-out starting points too and keeps the
     solution of lowest objective, the one the Python twin keeps from the same points; from a
-    start where the solve from x0 ends in a worse local minimum, that is a lower objective."""
+    start where the solve from x0 ends in a worse local minimum, that is a lower objective (the
+    first such start of the seed's first 40: which starts those are depends on the network)."""
     from nhcodegen.controllers import PythonMPC
     from nhcodegen.models import controller_network
     from nhcodegen.ocp import OCP, OCPSpec
@@ -442,9 +460,20 @@ def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum
     with CController(nh_build) as c:
         assert c.manifest["ocp"]["runtime_defaults"]["cold_starts"] == 1
         assert c.set_option("cold_starts", 0) == 23 and c.set_option("cold_starts", 5) == 23
+        starts = initial_states(pendulum, 100, COLD_SEED)
+
+        def first_solve(x0, n):
+            c.reset()
+            assert c.set_option("cold_starts", n) == 0
+            return c(x0)
+
+        worse = next((k for k in range(40) if first_solve(starts[k], 4)[1].objective
+                      < first_solve(starts[k], 1)[1].objective - 1.0), None)
+        assert worse is not None, "no start of the first 40 where the rolled-out points find a lower minimum"
+        print(f"start {worse}: the solve from x0 alone ends in a worse local minimum")
         # 5 and 32: starts where each start must run on a handle that forgot the one before
-        for start in (5, 30, 32):
-            x0 = initial_states(pendulum, 100, COLD_SEED)[start]
+        for start in sorted({5, 32, worse}):
+            x0 = starts[start]
             first = {}
             for n in (1, 4):
                 c.reset()
@@ -461,5 +490,5 @@ def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum
             assert info4.objective == pytest.approx(info_py.objective, rel=1e-8), start
             assert np.allclose(u4, u_py, atol=1e-6), start
             assert info4.objective <= first[1][1].objective and info4.iterations > first[1][1].iterations
-            if start == 30:  # the solve from x0 alone ends in a worse local minimum there
+            if start == worse:
                 assert info4.objective < first[1][1].objective - 1.0

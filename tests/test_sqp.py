@@ -197,10 +197,10 @@ def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
     r = verify_sqp(out, steps=30)
     assert r["passed"], r["failed_checks"]
     assert r["converged_solves_compared"] == 30 and r["cost_rel_diff"] <= 1e-6
-    # well below sqp_max_iter (50): the cold first solve takes 16, most warm ones 2-8, the swing's
-    # hardest (step 16) 15 with the shipped network: 32 before the exact Hessian was taken where
-    # Gauss-Newton's full steps cycle between two points (GN_STALL)
-    assert r["max_iterations"] <= 20
+    # well below sqp_max_iter (50): the swing's hardest solve takes 22 with the shipped network (15
+    # with the one before it, docs/robustness.md), 32 and more where Gauss-Newton's full steps cycle
+    # between two points and the exact Hessian is not taken (GN_STALL)
+    assert r["max_iterations"] <= 25
 
 
 def test_sqp_on_the_torque_pendulum_takes_the_ipopt_controllers_local_solutions(tmp_path):

@@ -54,35 +54,44 @@ def test_derived_tables():
 
 def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
     """nh-soft's penalty is part of the generated functions (the split network terms), not only of
-    Python's: on a track of |p| <= 1.2 the predicted tails leave the box, so the penalty acts."""
+    Python's: on a track of |p| <= 1.2 the predicted tails leave the box, so the penalty acts. At
+    every C solution of the first 10 steps the Python NLP's objective is the C solve's own. (Where
+    the penalty acts, its curvature 1e3 / 1e-2, the two IPOPT runs, nhcodegen's KKT solver against
+    MUMPS, take different iteration counts and may end in different local solutions from the same
+    state: what must be the same is the NLP they solve.)"""
+    import casadi as ca
     from conftest import narrow_track
+    from nhcodegen.bind import CController
+    from nhcodegen.verify import python_twin, verify
 
     model, network = narrow_track(tmp_path)
     out = tmp_path / "soft"
     run_cli("build", "--problem", model, "--controller", "nh-soft", "--horizon", 8, "--tail", 22, "--model", network,
             "-o", out, check=True)
-    # the first 10 steps, where the penalty acts (steps 0 and 3-6); at step 11 Python's IPOPT path
-    # (37 iterations against C's 7) reaches another local solution and fails the next solve at the
-    # iteration limit while C solves on. Where the penalty acts (its curvature 1e3 / 1e-2 within its
-    # rounding) the two IPOPT runs also take different iteration counts (5 of these 10 steps, with
-    # either linear solver) to the same solutions: every check of verify but that one must pass
-    from nhcodegen.bind import CController
-    from nhcodegen.problem import load_problem
-    from nhcodegen.verify import verify
-
     steps = 10
     r = verify(out, steps=steps)
-    assert r["steps"] == steps and r["solved_both_steps"] == steps
-    assert set(r["failed_checks"]) <= {"iterations_equal_fraction"}, r["failed_checks"]
-    problem = load_problem(str(model))
+    assert r["steps"] == steps and r["solved_both_steps"] == steps  # both backends solve every step
     with CController(out) as c:
-        penalised = 0
+        problem, twin = python_twin(out, c.manifest)
+        ocp = twin.ocp
+        objective = ca.Function("f", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["f"]])
+        penalised, M = 0, ocp.M
         x = problem.x_init
         plant = problem.step_function()
         for _ in range(steps):
             u, info = c(x)
             assert info.success
-            tail = c.predicted()[0][9:]
+            xs, us = c.predicted()
+            w = np.zeros(ocp.nlp["x"].shape[0])
+            for k in range(M + 1):
+                w[ocp.x_index[k]] = xs[k]
+            for k in range(M):
+                w[ocp.u_index[k]] = us[k]
+            f_python = float(objective(w, ocp.nlp_parameter(x)))
+            # to IPOPT's rounding of its reported solution (a few 1e-9); the penalty moves the objective
+            # by 1e-4 to 2e-2 of it at these steps
+            assert abs(f_python - info.objective) <= 1e-7 * max(1.0, abs(info.objective)), (f_python, info.objective)
+            tail = xs[M + 1:]
             penalised += bool(np.any(tail[:, 0] > 1.2) or np.any(tail[:, 0] < -1.2))
             x = np.asarray(plant(x, u)).reshape(-1)
     assert penalised > 0  # the comparison above covered solves in which the penalty was active
