@@ -315,7 +315,7 @@ def test_lazy_tail_bounds_fall_back_to_the_rows_where_they_bind(tmp_path):
     run_cli("build", "--problem", model, "--controller", "nh", "--horizon", 8, "--tail", 22, "--model", network,
             "-o", build_dir, check=True)
     problem = load_problem(str(model))
-    plant, tol = problem.step_function(), 1e-6 * max(1.0, float(problem.x_ub[0]))
+    plant, tol = problem.step_function(), 1e-6 * np.maximum(1.0, np.abs(problem.x_ub))
     for lazy in (True, False):
         with CController(build_dir) as c:
             assert c.set_lazy_tail_rows(lazy) == 0
@@ -325,7 +325,7 @@ def test_lazy_tail_bounds_fall_back_to_the_rows_where_they_bind(tmp_path):
                 assert info.success, (lazy, info.status)
                 tail = c.predicted()[0][M + 1:]
                 assert np.all(tail >= problem.x_lb - tol) and np.all(tail <= problem.x_ub + tol), lazy
-                on_bound += bool(np.any(np.abs(tail[:, 0]) >= problem.x_ub[0] - tol))
+                on_bound += bool(np.any(np.abs(tail[:, 0]) >= problem.x_ub[0] - tol[0]))
                 x = np.asarray(plant(x, u)).reshape(-1)
         assert on_bound > 0, lazy
 
@@ -442,7 +442,7 @@ def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, nh_hard_build, pend
             x = np.asarray(pendulum.step_function()(x, u)).ravel()
 
 
-COLD_SEED = 0  # the robustness starts of seed 0; start 30 is one where the cold solve from x0 finds a worse local minimum
+COLD_SEED = 0  # the robustness starts of seed 0 (the test finds among them one where the solve from x0 ends in a worse minimum)
 
 
 def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum):
@@ -490,5 +490,6 @@ def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum
             assert info4.objective == pytest.approx(info_py.objective, rel=1e-8), start
             assert np.allclose(u4, u_py, atol=1e-6), start
             assert info4.objective <= first[1][1].objective and info4.iterations > first[1][1].iterations
-            if start == worse:
-                assert info4.objective < first[1][1].objective - 1.0
+            if start == worse:  # and the Python twin finds the worse minimum from x0 alone too
+                assert first[1][1].objective == pytest.approx(each[0].objective, rel=1e-8)
+                assert min(i.objective for i in each[1:]) < each[0].objective - 1.0

@@ -198,8 +198,8 @@ def test_sqp_to_convergence_matches_ipopt(tmp_path, pendulum):
     assert r["passed"], r["failed_checks"]
     assert r["converged_solves_compared"] == 30 and r["cost_rel_diff"] <= 1e-6
     # well below sqp_max_iter (50): the swing's hardest solve takes 22 with the shipped network (15
-    # with the one before it, docs/robustness.md), 32 and more where Gauss-Newton's full steps cycle
-    # between two points and the exact Hessian is not taken (GN_STALL)
+    # with the one before it, docs/robustness.md; with that one 32 before the exact Hessian was taken
+    # where Gauss-Newton's full steps cycle between two points, GN_STALL)
     assert r["max_iterations"] <= 25
 
 

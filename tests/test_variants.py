@@ -62,6 +62,7 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
     import casadi as ca
     from conftest import narrow_track
     from nhcodegen.bind import CController
+    from nhcodegen.ocp import SOFT_TAIL_EPS, SOFT_TAIL_PENALTY
     from nhcodegen.verify import python_twin, verify
 
     model, network = narrow_track(tmp_path)
@@ -78,6 +79,7 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
         penalised, M = 0, ocp.M
         x = problem.x_init
         plant = problem.step_function()
+        half = (problem.x_ub - problem.x_lb) / 2  # the penalty's scale (OCP._tail_terms)
         for _ in range(steps):
             u, info = c(x)
             assert info.success
@@ -88,13 +90,16 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
             for k in range(M):
                 w[ocp.u_index[k]] = us[k]
             f_python = float(objective(w, ocp.nlp_parameter(x)))
-            # to IPOPT's rounding of its reported solution (a few 1e-9); the penalty moves the objective
-            # by 1e-4 to 2e-2 of it at these steps
-            assert abs(f_python - info.objective) <= 1e-7 * max(1.0, abs(info.objective)), (f_python, info.objective)
+            # to IPOPT's rounding of its reported solution (a few 1e-9); the penalty is 1e-4 to 2e-2 of
+            # the objective at these steps
+            tolerance = 1e-7 * max(1.0, abs(info.objective))
+            assert abs(f_python - info.objective) <= tolerance, (f_python, info.objective)
             tail = xs[M + 1:]
-            penalised += bool(np.any(tail[:, 0] > 1.2) or np.any(tail[:, 0] < -1.2))
+            excess = (np.maximum(0.0, tail - problem.x_ub) + np.maximum(0.0, problem.x_lb - tail)) / half
+            penalty = SOFT_TAIL_PENALTY * np.sum(np.sqrt(excess**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
+            penalised += bool(penalty > 100 * tolerance)
             x = np.asarray(plant(x, u)).reshape(-1)
-    assert penalised > 0  # the comparison above covered solves in which the penalty was active
+    assert penalised > 0  # the comparison covered solves whose penalty a C objective without it would miss
 
 
 @pytest.mark.parametrize("model, horizons", [("torque_pendulum", (15, 45)), ("planar_quadrotor", (6, 14))])
