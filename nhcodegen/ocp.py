@@ -513,3 +513,13 @@ class OCP:
 
     def inputs(self, w: np.ndarray) -> np.ndarray:
         return np.array([w[i] for i in self.u_index])
+
+    def decision_vector(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """The NLP's w of a plan: states x_0..x_M (rows of ``xs`` past M, a tail, are not in w) and
+        inputs u_0..u_{M-1}; the inverse of :meth:`states` and :meth:`inputs`."""
+        w = np.empty(self.n_w)
+        for k in range(self.M + 1):
+            w[self.x_index[k]] = xs[k]
+        for k in range(self.M):
+            w[self.u_index[k]] = us[k]
+        return w

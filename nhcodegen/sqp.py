@@ -257,15 +257,6 @@ VERIFY_TOLERANCES = {
 WARM_BARRIER = {"mu_init": WARM_MU_INIT, "bound_push": WARM_PUSH, "bound_frac": WARM_PUSH}
 
 
-def _w_of(ocp: OCP, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
-    w = np.empty(ocp.n_w)
-    for k in range(ocp.M + 1):
-        w[ocp.x_index[k]] = xs[k]
-    for k in range(ocp.M):
-        w[ocp.u_index[k]] = us[k]
-    return w
-
-
 def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str = "qpoases") -> dict[str, Any]:
     """The C SQP / RTI controller's closed loop, checked step by step: each RTI step's QP rebuilt
     in Python at the C controller's own linearisation point (its previous plan, shifted) and solved
@@ -304,7 +295,7 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
             if not info.success:
                 break
             xs, us = c.predicted()
-            w_c = _w_of(ocp, xs[:ocp.M + 1], us)
+            w_c = ocp.decision_vector(xs, us)
             xp = project_x0(problem, x)
             # a warm RTI solve is Gauss-Newton steps whatever exact_hessian says; an SQP solve of one step too
             # unless that step was exact

@@ -84,12 +84,7 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
             u, info = c(x)
             assert info.success
             xs, us = c.predicted()
-            w = np.zeros(ocp.nlp["x"].shape[0])
-            for k in range(M + 1):
-                w[ocp.x_index[k]] = xs[k]
-            for k in range(M):
-                w[ocp.u_index[k]] = us[k]
-            f_python = float(objective(w, ocp.nlp_parameter(x)))
+            f_python = float(objective(ocp.decision_vector(xs, us), ocp.nlp_parameter(x)))
             # to IPOPT's rounding of its reported solution (a few 1e-9); the penalty is 1e-4 to 2e-2 of
             # the objective at these steps
             tolerance = 1e-7 * max(1.0, abs(info.objective))
