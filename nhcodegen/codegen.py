@@ -67,10 +67,11 @@ def kkt_solver_choice(ocp: OCP) -> tuple[bool, str]:
 def runtime_defaults(ocp: OCP, solver: str = options.SOLVER_IPOPT) -> dict[str, float]:
     """The options the controller starts with (options.py), plus MUMPS where nhcodegen's KKT solver
     does not fit (kkt_solver_choice)."""
+    network = ocp.network is not None
     if solver != options.SOLVER_IPOPT:
-        return options.defaults(ocp.has_tail_rows, solver)
+        return options.defaults(ocp.has_tail_rows, solver, network)
     own, _ = kkt_solver_choice(ocp)
-    return {**options.defaults(ocp.has_tail_rows), **({} if own else {"linear_solver_mumps": 1})}
+    return {**options.defaults(ocp.has_tail_rows, network=network), **({} if own else {"linear_solver_mumps": 1})}
 DEFAULT_NAME = "nhmpc"  # the controller's name: prefix of its C symbols, macros, files and CMake targets
 RUNTIME_LIBRARY = "libnhmpc_runtime.a"  # the shared runtime, the same in every build: any number of controllers link it
 _NAME = re.compile(r"[a-z_][a-z0-9_]*")

@@ -58,6 +58,11 @@ def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
     return np.clip(np.nan_to_num(u, nan=0.0), problem.u_lb, problem.u_ub)
 
 
+def _accepted(sol, info: SolveInfo) -> bool:
+    """Whether a solve's solution is a plan to take: solved and finite."""
+    return info.success and bool(np.isfinite(np.asarray(sol["x"])).all())
+
+
 class PythonMPC:
     """Pure-Python MPC: ``casadi.nlpsol('ipopt')`` with a shifted warm start.
 
@@ -66,11 +71,15 @@ class PythonMPC:
     the barrier of the option table (:func:`options.ipopt_warm_start_options`); a solve with
     no previous solution is a cold start with IPOPT's own mu_init, as in C, from each of the
     first ``cold_starts`` starting points of :meth:`OCP.cold_guess` (the runtime option of the
-    same name; the solution of lowest objective is kept)."""
+    same name; the solution of lowest objective is kept). A warm solve after a successful one
+    that fails (not for time) or whose objective rose by more than ``reseed_rise`` is re-seeded
+    from the first ``reseed_starts`` of those points, as the C controller's (the runtime options
+    of the same names; their defaults those of a controller with or without a network, as the OCP's)."""
 
     backend = "python"
 
-    def __init__(self, ocp: OCP, *, warm_start: str = "primal", expand: bool = True, cold_starts: int | None = None):
+    def __init__(self, ocp: OCP, *, warm_start: str = "primal", expand: bool = True, cold_starts: int | None = None,
+                 reseed_starts: int | None = None, reseed_rise: float | None = None):
         if warm_start not in ("primal", "primal-dual"):
             raise ValueError(f"warm_start must be 'primal' or 'primal-dual', got {warm_start!r}")
         self.ocp, self.problem = ocp, ocp.problem
@@ -78,7 +87,13 @@ class PythonMPC:
         self.warm_start = warm_start
         if cold_starts is not None:
             check_option("cold_starts", cold_starts)  # the C controller's own range
-        self.cold_starts = int(option_defaults()["cold_starts"] if cold_starts is None else cold_starts)
+        defaults = option_defaults(network=ocp.network is not None)
+        self.cold_starts = int(defaults["cold_starts"] if cold_starts is None else cold_starts)
+        for name, value in (("reseed_starts", reseed_starts), ("reseed_rise", reseed_rise)):
+            if value is not None:
+                check_option(name, value)
+        self.reseed_starts = int(defaults["reseed_starts"] if reseed_starts is None else reseed_starts)
+        self.reseed_rise = float(defaults["reseed_rise"] if reseed_rise is None else reseed_rise)
         self.solver = ocp.nlpsol(expand=expand)
         self.warm_solver = (ocp.nlpsol(expand=expand, extra=ipopt_warm_start_options())
                             if warm_start == "primal-dual" else None)
@@ -97,16 +112,19 @@ class PythonMPC:
         self.lam_g: np.ndarray | None = None
         self.w_opt: np.ndarray | None = None
         self.failures = 0  # consecutive failed solves since the last success
+        self.last_objective: float | None = None  # of the last solve, if it succeeded
 
-    def solve(self, x: np.ndarray, w_guess: np.ndarray | None = None, params: np.ndarray | None = None):
-        """One solve from state x (at the parameters ``params``, else the controller's);
-        returns the raw solution dict and SolveInfo (no state change)."""
+    def solve(self, x: np.ndarray, w_guess: np.ndarray | None = None, params: np.ndarray | None = None,
+              cold: bool = False):
+        """One solve from state x (at the parameters ``params``, else the controller's; ``cold``:
+        from w_guess without the last duals); returns the raw solution dict and SolveInfo (no
+        state change)."""
         ocp = self.ocp
         w0 = ocp.initial_guess(x) if w_guess is None else w_guess
         p = ocp.nlp_parameter(x, self.params if params is None else params)
         args = dict(x0=w0, p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         solver = self.solver
-        if self.warm_solver is not None and self.lam_x is not None and w_guess is not None:
+        if self.warm_solver is not None and self.lam_x is not None and w_guess is not None and not cold:
             lam_g0, lam_x0 = ocp.shift_duals(self.lam_g, self.lam_x)
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
             solver = self.warm_solver
@@ -143,35 +161,50 @@ class PythonMPC:
             return self._fail(SolveInfo(False, "X0_Out_Of_Bounds", 0, 0.0))
         x = project_x0(self.problem, x)
         if self.w_opt is None:
-            sol, info = self._cold_solve(x)
+            sol, info = self._best_of(x, self.cold_starts)
         else:
-            sol, info = self.solve(x, self.warm_start_guess(x))
-        w = np.asarray(sol["x"]).reshape(-1)
-        if not info.success or not np.isfinite(w).all():
+            sol, info = self._warm_solve(x)
+        if not _accepted(sol, info):
+            self.last_objective = None
             return self._fail(info)
-        self.w_opt, self.failures = w, 0
+        self.w_opt, self.failures, self.last_objective = np.asarray(sol["x"]).reshape(-1), 0, info.objective
         self.lam_x = np.asarray(sol["lam_x"]).reshape(-1)
         self.lam_g = np.asarray(sol["lam_g"]).reshape(-1)
         u0 = self.ocp.inputs(self.w_opt)[0]
         return np.clip(u0, self.problem.u_lb, self.problem.u_ub), info
 
-    def _cold_solve(self, x: np.ndarray):
-        """The solve from each cold starting point; the accepted one of lowest objective (else
-        the first's failure), with the iterations of all of them. Each IPOPT run has its own time
-        limits here (the C controller's max_wall_time holds for the whole solve)."""
-        best, first, iterations, elapsed = None, None, 0, 0.0
-        for g in range(self.cold_starts):
+    def _warm_solve(self, x: np.ndarray):
+        """The solve from the shifted plan, re-seeded where it failed or its objective rose."""
+        sol, info = self.solve(x, self.warm_start_guess(x))
+        if self.last_objective is None:
+            return sol, info
+        if _accepted(sol, info):
+            rose = info.objective > self.last_objective + self.reseed_rise
+        else:
+            rose = info.status not in TIME_LIMIT_STATUSES
+        if not rose:
+            return sol, info
+        return self._best_of(x, self.reseed_starts, (sol, info))
+
+    def _best_of(self, x: np.ndarray, count: int, warm=None):
+        """The solves from the first ``count`` cold starting points (after the warm one, if
+        given); the accepted one of lowest objective (else the first's failure), with the
+        iterations of all of them. Each IPOPT run has its own time limits here (the C
+        controller's max_wall_time holds for the whole solve)."""
+        best, first = None, None
+        runs = [] if warm is None else [warm]
+        for g in range(count):
             guess = self.ocp.cold_guess(x, g, self.params)
-            if guess is None:
-                continue
-            sol, info = self.solve(x, guess)
+            if guess is not None:
+                runs.append(self.solve(x, guess, cold=True))
+                if runs[-1][1].status in TIME_LIMIT_STATUSES:  # the whole solve's time is up
+                    break
+        iterations, elapsed = 0, 0.0
+        for sol, info in runs:
             iterations, elapsed = iterations + info.iterations, elapsed + info.solve_time
-            accepted = info.success and np.isfinite(np.asarray(sol["x"])).all()
-            if accepted and (best is None or info.objective < best[1].objective):
+            if _accepted(sol, info) and (best is None or info.objective < best[1].objective):
                 best = (sol, info)
             first = first or (sol, info)
-            if info.status in TIME_LIMIT_STATUSES:  # the whole solve's time is up
-                break
         sol, info = best or first
         return sol, dataclasses.replace(info, iterations=iterations, solve_time=elapsed)
 
@@ -179,8 +212,10 @@ class PythonMPC:
         return None if self.w_opt is None else self.ocp.states(self.w_opt, self.params)
 
 
-def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal"):
-    """Any controller of the paper with the pure-Python backend; returns (controller, network)."""
+def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal",
+                           reseed_starts: int | None = None):
+    """Any controller of the paper with the pure-Python backend; returns (controller, network).
+    ``reseed_starts``: the runtime option of that name (None: its default)."""
     from .models import controller_network
     from .ocp import OCPSpec
 
@@ -193,7 +228,8 @@ def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: s
 
     if not get(ctrl).optimising:
         return ImitationController(problem, network), network
-    return PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), network), warm_start=warm_start), network
+    return (PythonMPC(OCP(problem, OCPSpec(ctrl, horizon, tail), network), warm_start=warm_start,
+                      reseed_starts=reseed_starts), network)
 
 
 class ImitationController:

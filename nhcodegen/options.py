@@ -31,9 +31,11 @@ APPLY_SQP_NUM = "sqp_num"            # the SQP/RTI controller: a real setting of
 APPLY_WARM_EXTEND = "warm_extend"    # the controller's own: the last stage of the shifted warm start
 APPLY_NET_HESSIAN = "net_hessian"    # the controller's own: the network's curvature in the Hessian or not
 APPLY_COLD_STARTS = "cold_starts"    # the controller's own: the starting points of a solve with no plan
+APPLY_RESEED_STARTS = "reseed_starts"  # the controller's own: the starting points of a re-seeded warm solve
+APPLY_RESEED_RISE = "reseed_rise"    # the controller's own: the objective's rise that re-seeds a warm solve
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
           APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM, APPLY_WARM_EXTEND, APPLY_NET_HESSIAN,
-          APPLY_COLD_STARTS)
+          APPLY_COLD_STARTS, APPLY_RESEED_STARTS, APPLY_RESEED_RISE)
 
 # the solvers a controller can be generated with (nhcodegen build --solver); IPOPT is the default
 SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP = "ipopt", "rti", "sqp"
@@ -65,6 +67,7 @@ class RuntimeOption:
     only_with_tail_rows: bool = False  # an option of controllers with tail-bound rows (nh) only
     solvers: tuple[str, ...] = _IPOPT_ONLY  # the solvers whose controllers have this option
     solver_defaults: tuple[tuple[str, float], ...] = ()  # (solver, default) where it differs from ``default``
+    default_without_network: float | None = None  # a controller without a network's default, where it differs
 
     def __post_init__(self) -> None:
         if self.apply not in _APPLY:
@@ -77,6 +80,8 @@ class RuntimeOption:
             raise ValueError(f"option {self.name}: default {self.default} outside its own range")
         if any(not self.accepts(v) or sv not in self.solvers for sv, v in self.solver_defaults):
             raise ValueError(f"option {self.name}: a solver's default outside its range or solvers")
+        if self.default_without_network is not None and not self.accepts(self.default_without_network):
+            raise ValueError(f"option {self.name}: its default without a network outside its range")
 
     @property
     def is_switch(self) -> bool:
@@ -207,6 +212,20 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "and their midpoint (each state clipped into its box). Each "
                   "runs to its own max_iter and max_cpu_time, as a new handle's first solve; max_wall_time holds for the "
                   "whole solve", integer=True, default=1),
+    # measured (docs/robustness.md, "Re-seeding"): a warm start keeps the closed loop in the basin of the
+    # plan it shifts, and where that is a worse local minimum (the pendulum left hanging, the cart held off
+    # centre near rest) the objective stops falling while a solve from scratch finds a lower one. Two
+    # starting points stabilise as many pendulum starts as four at half the longest solve. Off without a
+    # network: the baseline's objective (a horizon without a cost-to-go) rises in its nominal swing-up
+    # too, and re-seeding it stabilised no more pendulum starts
+    RuntimeOption("reseed_starts", 0, COLD_GUESSES, APPLY_RESEED_STARTS, "starting points of a re-seed: a warm "
+                  "solve after a successful one that fails, or whose objective exceeds that one's by more than "
+                  "reseed_rise, is followed by solves from the first reseed_starts starting points of cold_starts, "
+                  "each as a new handle's first, and the accepted solution of lowest objective of them all is kept; "
+                  "0: never re-seed (the default without a network). max_wall_time holds for the whole solve",
+                  integer=True, default=2, default_without_network=0),
+    RuntimeOption("reseed_rise", 0.0, POSITIVE_MAX, APPLY_RESEED_RISE, "the rise of the objective over the last "
+                  "successful solve's (in the objective's units) above which a warm solve re-seeds", default=1e-2),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}
@@ -218,11 +237,13 @@ def for_controller(tail_rows: bool, solver: str = SOLVER_IPOPT) -> tuple[Runtime
     return tuple(o for o in RUNTIME_OPTIONS if (tail_rows or not o.only_with_tail_rows) and solver in o.solvers)
 
 
-def defaults(tail_rows: bool = False, solver: str = SOLVER_IPOPT) -> dict[str, float]:
-    """The options a controller starts with (in table order)."""
+def defaults(tail_rows: bool = False, solver: str = SOLVER_IPOPT, network: bool = True) -> dict[str, float]:
+    """The options a controller starts with (in table order); ``network``: whether it has a network."""
     out = {}
     for o in for_controller(tail_rows, solver):
         value = dict(o.solver_defaults).get(solver, o.default)
+        if not network and o.default_without_network is not None:
+            value = o.default_without_network
         if value is not None:
             out[o.name] = value
     return out

@@ -442,6 +442,65 @@ def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, nh_hard_build, pend
             x = np.asarray(pendulum.step_function()(x, u)).ravel()
 
 
+RESEED_SEED = 0  # the robustness starts of seed 0 (the test finds among them one where a re-seed keeps a lower minimum)
+
+
+def _loop(c, plant, x0, steps):
+    """(state, input, SolveInfo) of each step of a closed loop from x0 under the C controller."""
+    c.reset()
+    x, out = np.asarray(x0, dtype=float), []
+    for _ in range(steps):
+        u, info = c(x)
+        out.append((x, u, info))
+        x = np.asarray(plant(x, u, None), dtype=float)
+    return out
+
+
+def test_reseed_keeps_a_lower_minimum_where_the_objective_rose_as_python_does(nh_build, pendulum):
+    """A warm solve whose objective rose by more than reseed_rise over the last one's also solves
+    from the cold starting points and keeps the lowest: where it changes the loop, the warm solve
+    alone had risen and the plan kept is lower; the Python twin makes the same solves along the
+    loop (objective and iterations, re-seeded steps included)."""
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    print(f"seed {RESEED_SEED}")
+    plant, steps = pendulum.plant(), 30
+    with CController(nh_build) as c:
+        defaults = c.manifest["ocp"]["runtime_defaults"]
+        assert defaults["reseed_starts"] == 2 and defaults["reseed_rise"] == 1e-2
+        for name, bad in (("reseed_starts", 5), ("reseed_starts", 1.5), ("reseed_rise", -1e-3)):
+            assert c.set_option(name, bad) == 23, (name, bad)
+        found = None
+        for start, x0 in enumerate(initial_states(pendulum, 20, RESEED_SEED)):
+            reseeded = _loop(c, plant, x0, steps)
+            assert c.set_option("reseed_starts", 0) == 0
+            warm_only = _loop(c, plant, x0, steps)
+            assert c.set_option("reseed_starts", defaults["reseed_starts"]) == 0
+            k = next((t for t in range(steps) if not np.array_equal(reseeded[t][1], warm_only[t][1])), None)
+            if k is not None:
+                found = (start, k, reseeded, warm_only)
+                break
+    assert found is not None, "no start of the first 20 where a re-seed changes the first 30 steps"
+    start, k, reseeded, warm_only = found
+    print(f"start {start}: the re-seed first changes step {k}")
+    assert k > 0  # a first solve has no plan to re-seed
+    before, rose, kept = reseeded[k - 1][2], warm_only[k][2], reseeded[k][2]
+    assert before.success and rose.success and kept.success
+    assert rose.objective > before.objective + 1e-2
+    assert kept.objective < rose.objective and kept.iterations > rose.iterations
+
+    ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
+    py = PythonMPC(ocp, warm_start="primal-dual")
+    for t, (x, u, info) in enumerate(reseeded[: k + 5]):
+        u_py, info_py = py(x)
+        assert info_py.success and info_py.objective == pytest.approx(info.objective, rel=1e-8), t
+        assert info_py.iterations == info.iterations, t
+        np.testing.assert_allclose(u_py, u, atol=1e-6)
+
+
 COLD_SEED = 0  # the robustness starts of seed 0 (the test finds among them one where the solve from x0 ends in a worse minimum)
 
 

@@ -489,3 +489,51 @@ def test_cold_starts_on_a_two_input_model_with_parameters(quad_nh):
             assert info_c.success and info_py.success
             assert info_c.objective == pytest.approx(info_py.objective, rel=1e-7), x0
             np.testing.assert_allclose(u_c, u_py, atol=1e-5)
+
+
+def test_reseed_on_a_two_input_model_with_parameters_equals_python(quad_nh):
+    """The quadrotor at set parameters, re-seeding wherever the objective rises at all
+    (reseed_rise 0): the re-seeds run (more iterations than the warm starts alone at some
+    steps) and the Python twin makes the same solves along the loop, their runs included."""
+    from nhcodegen.bind import CController
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.network import load_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    quad, work, report = quad_nh
+    ocp = OCP(quad, OCPSpec("nh", 6, 14), load_network(report["best"]))
+    p = np.array([1.2, 0.45])
+    plant, steps = quad.plant(), 25
+    x0 = initial_states(quad, 1, SEED)[0]
+
+    def c_loop(c):
+        c.reset()
+        c.set_parameters(p)
+        x, out = x0.copy(), []
+        for _ in range(steps):
+            u, info = c(x)
+            out.append((x, u, info))
+            x = np.asarray(plant(x, u, p), dtype=float)
+        return out
+
+    with CController(work / "nh") as c:
+        starts = c.manifest["ocp"]["runtime_defaults"]["reseed_starts"]
+        assert starts > 0 and c.set_option("reseed_rise", 0.0) == 0
+        reseeded = c_loop(c)
+        assert c.set_option("reseed_starts", 0) == 0
+        warm_only = c_loop(c)
+    extra = [t for t, (a, b) in enumerate(zip(reseeded, warm_only)) if a[2].iterations > b[2].iterations]
+    print(f"re-seeded steps {extra}")
+    assert extra
+    py, py_warm_only = (PythonMPC(ocp, warm_start="primal-dual", reseed_rise=0.0, reseed_starts=n) for n in (starts, 0))
+    for twin in (py, py_warm_only):
+        twin.set_parameters(p)
+    for t, (x, u, info) in enumerate(reseeded):
+        (u_py, info_py), (_, info_warm) = py(x), py_warm_only(x)
+        assert info_py.success == info.success, t
+        assert info_py.objective == pytest.approx(info.objective, rel=1e-7), t
+        np.testing.assert_allclose(u_py, u, atol=1e-5)
+        # the same runs (the iteration counts of two KKT solvers may part by one or two)
+        assert abs(info_py.iterations - info.iterations) <= 2, t
+        assert (info_py.iterations > info_warm.iterations) == (t in extra), t

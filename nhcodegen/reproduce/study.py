@@ -43,6 +43,9 @@ OPTIMISING = tuple(v.name for v in variants.VARIANTS if v.paper and v.optimising
 # simulate.STABILISED_TOL of the reference in every component (the one definition of the project).
 # the pole alone: |theta_T| and |omega_T| below this
 UPRIGHT_TOL = 0.05
+# the paper's MPC warm-starts every solve from the last plan and nothing else: the product's re-seeding
+# of a solve whose objective rose (the runtime option reseed_starts) is left out of its tables
+PAPER_RESEED_STARTS = 0
 
 # The paper's figures (Tables II and III, Sec. IV-A), quoted, never computed.
 PAPER: dict[str, Any] = {
@@ -197,11 +200,15 @@ def closed_loops_job(job: tuple) -> dict:
     problem = load_problem(problem_spec)
     controllers: dict[str, Any] = {}
     if "python" in order:
-        controllers["python"], _ = make_python_controller(problem, controller, horizon, tail, model_path)
+        controllers["python"], _ = make_python_controller(problem, controller, horizon, tail, model_path,
+                                                          reseed_starts=PAPER_RESEED_STARTS)
     if "c" in order:
         from ..bind import CController
 
         controllers["c"] = CController(build_dir)
+        if "reseed_starts" in controllers["c"].manifest.get("ocp", {}).get("runtime_defaults", {}):
+            if controllers["c"].set_option("reseed_starts", PAPER_RESEED_STARTS) != 0:
+                raise RuntimeError(f"{build_dir}: the controller refused reseed_starts {PAPER_RESEED_STARTS}")
     try:
         runs, counts = [], {}
         for position, backend in enumerate(order):
@@ -222,7 +229,7 @@ def sweep_job(job: tuple) -> dict:
 
     problem_spec, horizon, steps = job
     problem = load_problem(problem_spec)
-    controller, _ = make_python_controller(problem, "baseline", horizon, 0, None)
+    controller, _ = make_python_controller(problem, "baseline", horizon, 0, None, reseed_starts=PAPER_RESEED_STARTS)
     return _closed_loop_record(run_closed_loop(problem, controller, steps=steps), 0, 0, horizon, 0)
 
 
