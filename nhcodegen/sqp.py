@@ -261,8 +261,8 @@ def verify_sqp(build_dir, steps: int | None = None, problem=None, qp_solver: str
     """The C SQP / RTI controller's closed loop, checked step by step: each RTI step's QP rebuilt
     in Python at the C controller's own linearisation point (its previous plan, shifted) and solved
     by CasADi's qpsol; each converged solve against IPOPT from the same state; J against the IPOPT
-    controller's closed loop. Gauss-Newton steps only (the build's default): the RTI check needs no
-    multipliers, which the C API does not expose."""
+    controller's closed loop (without re-seeding, which the SQP family does not do). Gauss-Newton steps
+    only (the build's default): the RTI check needs no multipliers, which the C API does not expose."""
     from pathlib import Path
 
     from .bind import CController

@@ -68,8 +68,10 @@ def python_twin(build_dir: Path, manifest: dict[str, Any], problem=None):
         if network.digest() != manifest["network"]["digest"]:
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
     ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"], s.get("gamma", 0.0)), network)
-    dual = manifest["ocp"].get("runtime_defaults", {}).get("warm_start", 0)
-    return problem, PythonMPC(ocp, warm_start="primal-dual" if dual else "primal")
+    defaults = manifest["ocp"].get("runtime_defaults", {})
+    # a build without the option (SQP, RTI, or one from before it) does not re-seed
+    return problem, PythonMPC(ocp, warm_start="primal-dual" if defaults.get("warm_start", 0) else "primal",
+                              reseed_starts=int(defaults.get("reseed_starts", 0)), reseed_rise=defaults.get("reseed_rise"))
 
 
 @dataclasses.dataclass

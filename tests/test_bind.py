@@ -445,7 +445,7 @@ def test_plan_tail_is_the_network_at_the_plans_x_M(nh_build, nh_hard_build, pend
 RESEED_SEED = 0  # the robustness starts of seed 0 (the test finds among them one where a re-seed keeps a lower minimum)
 
 
-def _loop(c, plant, x0, steps):
+def _records(c, plant, x0, steps):
     """(state, input, SolveInfo) of each step of a closed loop from x0 under the C controller."""
     c.reset()
     x, out = np.asarray(x0, dtype=float), []
@@ -475,9 +475,9 @@ def test_reseed_keeps_a_lower_minimum_where_the_objective_rose_as_python_does(nh
             assert c.set_option(name, bad) == 23, (name, bad)
         found = None
         for start, x0 in enumerate(initial_states(pendulum, 20, RESEED_SEED)):
-            reseeded = _loop(c, plant, x0, steps)
+            reseeded = _records(c, plant, x0, steps)
             assert c.set_option("reseed_starts", 0) == 0
-            warm_only = _loop(c, plant, x0, steps)
+            warm_only = _records(c, plant, x0, steps)
             assert c.set_option("reseed_starts", defaults["reseed_starts"]) == 0
             k = next((t for t in range(steps) if not np.array_equal(reseeded[t][1], warm_only[t][1])), None)
             if k is not None:
