@@ -184,25 +184,26 @@ class PythonMPC:
             rose = info.status not in TIME_LIMIT_STATUSES
         if not rose:
             return sol, info
-        return self._best_of(x, self.reseed_starts, (sol, info))
+        return self._best_of(x, self.reseed_starts, (sol, info), margin=self.reseed_rise)
 
-    def _best_of(self, x: np.ndarray, count: int, warm=None):
+    def _best_of(self, x: np.ndarray, count: int, warm=None, margin: float = 0.0):
         """The solves from the first ``count`` cold starting points (after the warm one, if
-        given); the accepted one of lowest objective (else the first's failure), with the
-        iterations of all of them. Each IPOPT run has its own time limits here (the C
-        controller's max_wall_time holds for the whole solve)."""
+        given); the accepted one of lowest objective, a later one replacing it only where lower by
+        more than ``margin`` (else the first's failure), with the iterations of all of them. Each
+        IPOPT run has its own time limits here (the C controller's max_wall_time holds for the
+        whole solve)."""
         best, first = None, None
         runs = [] if warm is None else [warm]
         for g in range(count):
             guess = self.ocp.cold_guess(x, g, self.params)
             if guess is not None:
                 runs.append(self.solve(x, guess, cold=True))
-                if runs[-1][1].status in TIME_LIMIT_STATUSES:  # the whole solve's time is up
+                if runs[-1][1].status in TIME_LIMIT_STATUSES:  # a time limit ends the runs, as in C
                     break
         iterations, elapsed = 0, 0.0
         for sol, info in runs:
             iterations, elapsed = iterations + info.iterations, elapsed + info.solve_time
-            if _accepted(sol, info) and (best is None or info.objective < best[1].objective):
+            if _accepted(sol, info) and (best is None or info.objective < best[1].objective - margin):
                 best = (sol, info)
             first = first or (sol, info)
         sol, info = best or first

@@ -219,13 +219,16 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
     # network: the baseline's objective (a horizon without a cost-to-go) rises in its nominal swing-up
     # too, and re-seeding it stabilised no more pendulum starts
     RuntimeOption("reseed_starts", 0, COLD_GUESSES, APPLY_RESEED_STARTS, "starting points of a re-seed: a warm "
-                  "solve after a successful one that fails, or whose objective exceeds that one's by more than "
-                  "reseed_rise, is followed by solves from the first reseed_starts starting points of cold_starts, "
-                  "each as a new handle's first, and the accepted solution of lowest objective of them all is kept; "
-                  "0: never re-seed (the default without a network). max_wall_time holds for the whole solve",
-                  integer=True, default=2, default_without_network=0),
-    RuntimeOption("reseed_rise", 0.0, POSITIVE_MAX, APPLY_RESEED_RISE, "the rise of the objective over the last "
-                  "successful solve's (in the objective's units) above which a warm solve re-seeds", default=1e-2),
+                  "solve after a successful one that fails (not for time), or whose objective exceeds that one's by "
+                  "more than reseed_rise (a new x0 or new parameters included), is followed by solves from the first "
+                  "reseed_starts starting points of cold_starts, each as a new handle's first (so the next solve "
+                  "re-analyses the NLP unless the last run's plan is kept), and the accepted solution of lowest "
+                  "objective is kept, a fresh one only where lower than the warm one by more than reseed_rise; 0: never "
+                  "re-seed (the default without a network). Each runs to its own max_iter and max_cpu_time; "
+                  "max_wall_time holds for the whole solve", integer=True, default=2, default_without_network=0),
+    RuntimeOption("reseed_rise", 0.0, POSITIVE_MAX, APPLY_RESEED_RISE, "the rise of the objective over the previous "
+                  "solve's, if that succeeded (in the objective's units), above which a warm solve re-seeds; a fresh "
+                  "plan replaces the warm one only where lower by more than this", default=1e-2),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

@@ -493,47 +493,41 @@ def test_cold_starts_on_a_two_input_model_with_parameters(quad_nh):
 
 def test_reseed_on_a_two_input_model_with_parameters_equals_python(quad_nh):
     """The quadrotor at set parameters, re-seeding wherever the objective rises at all
-    (reseed_rise 0): the re-seeds run (more iterations than the warm starts alone at some
-    steps) and the Python twin makes the same solves along the loop, their runs included."""
+    (reseed_rise 0): the Python twin re-seeds exactly at the steps whose warm solve rose (more
+    iterations than a twin that never re-seeds, at those steps only), and the C controller makes
+    the same solves along its loop."""
     from nhcodegen.bind import CController
     from nhcodegen.controllers import PythonMPC
     from nhcodegen.network import load_network
     from nhcodegen.ocp import OCP, OCPSpec
     from nhcodegen.robustness import initial_states
 
+    print(f"seed {SEED}")
     quad, work, report = quad_nh
     ocp = OCP(quad, OCPSpec("nh", 6, 14), load_network(report["best"]))
     p = np.array([1.2, 0.45])
     plant, steps = quad.plant(), 25
-    x0 = initial_states(quad, 1, SEED)[0]
-
-    def c_loop(c):
-        c.reset()
-        c.set_parameters(p)
-        x, out = x0.copy(), []
-        for _ in range(steps):
-            u, info = c(x)
-            out.append((x, u, info))
-            x = np.asarray(plant(x, u, p), dtype=float)
-        return out
-
+    x = initial_states(quad, 1, SEED)[0]
     with CController(work / "nh") as c:
         starts = c.manifest["ocp"]["runtime_defaults"]["reseed_starts"]
         assert starts > 0 and c.set_option("reseed_rise", 0.0) == 0
-        reseeded = c_loop(c)
-        assert c.set_option("reseed_starts", 0) == 0
-        warm_only = c_loop(c)
-    extra = [t for t, (a, b) in enumerate(zip(reseeded, warm_only)) if a[2].iterations > b[2].iterations]
-    print(f"re-seeded steps {extra}")
-    assert extra
-    py, py_warm_only = (PythonMPC(ocp, warm_start="primal-dual", reseed_rise=0.0, reseed_starts=n) for n in (starts, 0))
-    for twin in (py, py_warm_only):
-        twin.set_parameters(p)
-    for t, (x, u, info) in enumerate(reseeded):
-        (u_py, info_py), (_, info_warm) = py(x), py_warm_only(x)
-        assert info_py.success == info.success, t
-        assert info_py.objective == pytest.approx(info.objective, rel=1e-7), t
-        np.testing.assert_allclose(u_py, u, atol=1e-5)
-        # the same runs (the iteration counts of two KKT solvers may part by one or two)
-        assert abs(info_py.iterations - info.iterations) <= 2, t
-        assert (info_py.iterations > info_warm.iterations) == (t in extra), t
+        c.set_parameters(p)
+        py, py_warm_only = (PythonMPC(ocp, warm_start="primal-dual", reseed_rise=0.0, reseed_starts=n) for n in (starts, 0))
+        for twin in (py, py_warm_only):
+            twin.set_parameters(p)
+        last, rose_at = None, []
+        for t in range(steps):
+            (u, info), (u_py, info_py), (_, alone) = c(x), py(x), py_warm_only(x)
+            assert info.success and info_py.success and alone.success, t
+            assert info_py.objective == pytest.approx(info.objective, rel=1e-7), t
+            np.testing.assert_allclose(u_py, u, atol=1e-5)
+            assert abs(info_py.iterations - info.iterations) <= 2, t  # two KKT solvers may part by an iteration or two
+            rose = last is not None and alone.objective > last
+            assert (info_py.iterations > alone.iterations) == rose, t
+            rose_at += [t] if rose else []
+            # the twin without re-seeds solves from its own plans: the same ones while the re-seeds keep the warm plan
+            assert alone.objective == pytest.approx(info_py.objective, rel=1e-9), t
+            last = info_py.objective
+            x = np.asarray(plant(x, u, p), dtype=float)
+    print(f"re-seeded steps {rose_at}")
+    assert rose_at
