@@ -192,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit [s] (as firmware would set it)")
     p.add_argument("--cold-starts", type=int, default=None,
                    help="starting points of each loop's first solve, the best kept (the runtime option cold_starts; default: its default, 1)")
+    p.add_argument("--reseed-starts", type=int, default=None,
+                   help="starting points of a re-seeded warm solve, for every controller of the run (the runtime option "
+                        "reseed_starts, 0: no re-seed; default: each controller's own, 2 with a network, 0 without)")
     _add_param(p, "every run (default for a problem with parameters: constant values drawn from their box with each start)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
@@ -551,8 +554,10 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
     from .options import BY_NAME as OPTIONS
 
-    if args.cold_starts is not None and not OPTIONS["cold_starts"].accepts(args.cold_starts):
-        raise NhError(f"--cold-starts {args.cold_starts}: must be an {OPTIONS['cold_starts'].range_text()}")
+    for flag, name in (("--cold-starts", "cold_starts"), ("--reseed-starts", "reseed_starts")):
+        value = getattr(args, name)
+        if value is not None and not OPTIONS[name].accepts(value):
+            raise NhError(f"{flag} {value}: must be an {OPTIONS[name].range_text()}")
     problem = load_problem(args.problem)
     from .parameters import parse_schedule
 
@@ -560,7 +565,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     backends = ["c", "python"] if args.backend == "both" else [args.backend]
     out = Path(args.output)
     specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time,
-                        cold_starts=args.cold_starts)
+                        cold_starts=args.cold_starts, reseed_starts=args.reseed_starts)
     records = Path(args.records) if args.records else out / "records.jsonl"
     r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
             workers=args.workers, progress=_progress(args), records=records, scheduler=args.scheduler,

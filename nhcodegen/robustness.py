@@ -64,6 +64,7 @@ class ControllerSpec:
     model: str | None = None  # network file (None: the shipped one)
     max_wall_time: float | None = None  # per-solve wall-clock limit [s]
     cold_starts: int | None = None  # starting points of a solve with no plan (None: the option's default)
+    reseed_starts: int | None = None  # starting points of a re-seeded warm solve (None: the controller's default)
 
     @property
     def label(self) -> str:
@@ -78,6 +79,8 @@ class ControllerSpec:
                 raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
             if self.cold_starts is not None and c.set_option("cold_starts", self.cold_starts) != 0:
                 raise NhError(f"--cold-starts {self.cold_starts}: must be an {OPTIONS['cold_starts'].range_text()}")
+            if self.reseed_starts is not None and c.set_option("reseed_starts", self.reseed_starts) != 0:
+                raise NhError(f"--reseed-starts {self.reseed_starts}: must be an {OPTIONS['reseed_starts'].range_text()}")
             return c
         from .controllers import PythonMPC
         from .models import controller_network
@@ -88,7 +91,7 @@ class ControllerSpec:
         # the C controller's warm start (its default): --backend both then compares one algorithm, whose
         # local solution where a solve is nearly infeasible depends on the duals it starts from
         return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra),
-                         warm_start="primal-dual", cold_starts=self.cold_starts)
+                         warm_start="primal-dual", cold_starts=self.cold_starts, reseed_starts=self.reseed_starts)
 
 
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
@@ -256,7 +259,8 @@ def format_table(r: dict[str, Any]) -> str:
 
 def build_specs(problem, problem_spec: str, names: list[str], backends: list[str], out_dir: Path,
                 model: str | None = None, max_wall_time: float | None = None,
-                horizons: tuple[int, int] | None = None, cold_starts: int | None = None) -> dict[str, ControllerSpec]:
+                horizons: tuple[int, int] | None = None, cold_starts: int | None = None,
+                reseed_starts: int | None = None) -> dict[str, ControllerSpec]:
     """A spec per (controller, backend), with the problem's horizons (``horizons``: the network
     controllers' (M, tail) instead, those of their network); C controllers are built here."""
     from .bind import compile_module
@@ -277,6 +281,6 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
                 build(BuildSettings(name, h, t, problem_spec, net), build_dir)
                 compile_module(build_dir)  # once here, not in every worker
                 build_dir = str(build_dir.absolute())  # workers (a cluster's too) may run elsewhere
-            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time, cold_starts)
+            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time, cold_starts, reseed_starts)
             specs[s.label] = s
     return specs

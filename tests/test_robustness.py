@@ -91,3 +91,33 @@ def test_soft_tail_bounds_penalise_only_the_violation(pendulum):
         expected = SOFT_TAIL_PENALTY * np.sum(np.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
         assert float(f_soft(w, x)) - float(f_free(w, x)) == pytest.approx(expected, rel=1e-9, abs=1e-9)
     assert expected > 0  # the second state's predicted tail does leave the box
+
+
+def test_reseed_starts_reaches_both_backends(nh_build, pendulum, tmp_path):
+    """--reseed-starts K is the runtime option of every controller of the run: a C spec with 0
+    makes the same loop as the controller with the option set to 0, which is not the default's
+    (seed 0, start 0 re-seeds in its first steps); the Python spec takes it too; a value out of
+    range is refused before anything is built."""
+    from conftest import run_cli
+
+    from nhcodegen.bind import CController
+    from nhcodegen.simulate import run_closed_loop
+
+    print(f"seed {SEED}")
+    x0 = robustness.initial_states(pendulum, 1, SEED)[0]
+
+    def iterations(c):
+        return run_closed_loop(pendulum, c, steps=10, x_init=x0, stop_on_failure=False).iterations.tolist()
+
+    off = iterations(ControllerSpec("nh-soft", 8, 22, "c", str(nh_build), reseed_starts=0).make(pendulum))
+    with CController(nh_build) as c:
+        default = iterations(c)
+        assert c.set_option("reseed_starts", 0) == 0
+        assert iterations(c) == off != default
+    assert ControllerSpec("nh-soft", 8, 22, "python", reseed_starts=0).make(pendulum).reseed_starts == 0
+    assert ControllerSpec("nh-soft", 8, 22, "python").make(pendulum).reseed_starts == 2
+    assert ControllerSpec("baseline", 30, 0, "python").make(pendulum).reseed_starts == 0  # no network: off
+    out = tmp_path / "rob"
+    p = run_cli("robustness", "--reseed-starts", 5, "--starts", 2, "-o", out)
+    assert p.returncode == 1 and not out.exists()
+    assert p.stderr.strip().splitlines()[-1] == "nhcodegen robustness: error: --reseed-starts 5: must be an integer in [0, 4]"
