@@ -85,13 +85,11 @@ class PythonMPC:
         self.ocp, self.problem = ocp, ocp.problem
         self.name = ocp.spec.controller
         self.warm_start = warm_start
-        if cold_starts is not None:
-            check_option("cold_starts", cold_starts)  # the C controller's own range
+        for name, value in (("cold_starts", cold_starts), ("reseed_starts", reseed_starts), ("reseed_rise", reseed_rise)):
+            if value is not None:
+                check_option(name, value)  # the C controller's own range
         defaults = option_defaults(network=ocp.network is not None)
         self.cold_starts = int(defaults["cold_starts"] if cold_starts is None else cold_starts)
-        for name, value in (("reseed_starts", reseed_starts), ("reseed_rise", reseed_rise)):
-            if value is not None:
-                check_option(name, value)
         self.reseed_starts = int(defaults["reseed_starts"] if reseed_starts is None else reseed_starts)
         self.reseed_rise = float(defaults["reseed_rise"] if reseed_rise is None else reseed_rise)
         self.solver = ocp.nlpsol(expand=expand)

@@ -77,10 +77,9 @@ class ControllerSpec:
             c = CController(self.build_dir)
             if self.max_wall_time is not None and c.set_option("max_wall_time", self.max_wall_time) != 0:
                 raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
-            if self.cold_starts is not None and c.set_option("cold_starts", self.cold_starts) != 0:
-                raise NhError(f"--cold-starts {self.cold_starts}: must be an {OPTIONS['cold_starts'].range_text()}")
-            if self.reseed_starts is not None and c.set_option("reseed_starts", self.reseed_starts) != 0:
-                raise NhError(f"--reseed-starts {self.reseed_starts}: must be an {OPTIONS['reseed_starts'].range_text()}")
+            for name, value in (("cold_starts", self.cold_starts), ("reseed_starts", self.reseed_starts)):
+                if value is not None and c.set_option(name, value) != 0:
+                    raise NhError(f"--{name.replace('_', '-')} {value}: must be an {OPTIONS[name].range_text()}")
             return c
         from .controllers import PythonMPC
         from .models import controller_network
