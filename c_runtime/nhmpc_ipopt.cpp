@@ -455,7 +455,8 @@ int nhmpc_ipopt_set_str(nhmpc_ipopt *s, const char *name, const char *value) {
 
 namespace {
 
-// IPOPT's max_iter for the next solve only (nhmpc_ipopt::max_iter keeps the user's value)
+// IPOPT's max_iter for the next solve only (nhmpc_ipopt::max_iter keeps the value last set with
+// nhmpc_ipopt_set_int: the caller's, which for one run of a controller's solve is its cap)
 bool set_iteration_cap(nhmpc_ipopt *s, int cap) {
     try {
         return set_option(s, "max_iter", cap);

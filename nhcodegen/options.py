@@ -33,9 +33,10 @@ APPLY_NET_HESSIAN = "net_hessian"    # the controller's own: the network's curva
 APPLY_COLD_STARTS = "cold_starts"    # the controller's own: the starting points of a solve with no plan
 APPLY_RESEED_STARTS = "reseed_starts"  # the controller's own: the starting points of a re-seeded warm solve
 APPLY_RESEED_RISE = "reseed_rise"    # the controller's own: the objective's rise that re-seeds a warm solve
+APPLY_SOLVE_MAX_ITER = "solve_max_iter"  # the controller's own: the iterations of one solve over all its runs
 _APPLY = (APPLY_IPOPT_INT, APPLY_IPOPT_NUM, APPLY_WARM_START, APPLY_WARM_MU, APPLY_KKT_SOLVER, APPLY_CPU_TIME,
           APPLY_WALL_TIME, APPLY_LAZY_TAIL_ROWS, APPLY_SQP_INT, APPLY_SQP_NUM, APPLY_WARM_EXTEND, APPLY_NET_HESSIAN,
-          APPLY_COLD_STARTS, APPLY_RESEED_STARTS, APPLY_RESEED_RISE)
+          APPLY_COLD_STARTS, APPLY_RESEED_STARTS, APPLY_RESEED_RISE, APPLY_SOLVE_MAX_ITER)
 
 # the solvers a controller can be generated with (nhcodegen build --solver); IPOPT is the default
 SOLVER_IPOPT, SOLVER_RTI, SOLVER_SQP = "ipopt", "rti", "sqp"
@@ -133,7 +134,8 @@ WARM_PUSH = 1e-9
 WARM_MU_INIT = 1e-6
 
 RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
-    RuntimeOption("max_iter", 0, 1e8, APPLY_IPOPT_INT, "IPOPT iterations per solve", integer=True),
+    RuntimeOption("max_iter", 0, 1e8, APPLY_IPOPT_INT, "IPOPT iterations of one run (a solve is one run, or several: "
+                  "cold starts, a re-seed; solve_max_iter bounds their sum)", integer=True),
     _positive("max_cpu_time", "limit of one solve in process CPU time [s], checked at every IPOPT iteration", APPLY_CPU_TIME),
     _positive("tol", "IPOPT's convergence tolerance"),
     _positive("acceptable_tol", "IPOPT's acceptable tolerance"),
@@ -229,6 +231,14 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
     RuntimeOption("reseed_rise", 0.0, POSITIVE_MAX, APPLY_RESEED_RISE, "the rise of the objective over the previous "
                   "solve's, if that succeeded (in the objective's units), above which a warm solve re-seeds; a fresh "
                   "plan replaces the warm one only where lower by more than this", default=1e-2),
+    # measured (docs/robustness.md, "The cost of a failed solve"): a re-seeded solve is up to 1 +
+    # reseed_starts runs of max_iter; a solve of three runs, 256 iterations, took 54 ms on this
+    # machine with nothing else running (the pendulum nh-soft), past the 50 ms a failed solve may
+    # cost. Twice max_iter changed no kept plan when replayed on the logged runs of 10 000 solves
+    RuntimeOption("solve_max_iter", 1, 1e8, APPLY_SOLVE_MAX_ITER, "IPOPT iterations of one solve, summed over "
+                  "its runs (the starting points of a solve with no plan, a warm run and its re-seed): a run starts "
+                  "only while some are left and stops at max_iter or at those left, whichever is fewer",
+                  integer=True, default=200),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

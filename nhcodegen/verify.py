@@ -28,6 +28,7 @@ from .codegen import NETWORK_FILE
 from .models import controller_network
 from .network import load_network
 from .ocp import OCP, OCPSpec
+from . import options
 from .parallel import progress_bar
 from .variants import NETWORK_KIND
 from .problem import check_same_problem, unit_suffix
@@ -69,9 +70,11 @@ def python_twin(build_dir: Path, manifest: dict[str, Any], problem=None):
             raise NhError(f"{build_dir}: the network file differs from the one the build used; rebuild it")
     ocp = OCP(problem, OCPSpec(s["controller"], s["horizon"], s["tail"], s.get("gamma", 0.0)), network)
     defaults = manifest["ocp"].get("runtime_defaults", {})
-    # a build without the option (SQP, RTI, or one from before it) does not re-seed
+    # a build without the option (SQP, RTI, or one from before it) does not re-seed, nor bound a
+    # solve's iterations over its runs
     return problem, PythonMPC(ocp, warm_start="primal-dual" if defaults.get("warm_start", 0) else "primal",
-                              reseed_starts=int(defaults.get("reseed_starts", 0)), reseed_rise=defaults.get("reseed_rise"))
+                              reseed_starts=int(defaults.get("reseed_starts", 0)), reseed_rise=defaults.get("reseed_rise"),
+                              solve_max_iter=int(defaults.get("solve_max_iter", options.BY_NAME["solve_max_iter"].high)))
 
 
 @dataclasses.dataclass

@@ -171,6 +171,38 @@ def assert_reset_is_a_new_handle(build_dir, problem, steps: int = 40) -> None:
     np.testing.assert_array_equal(again.iterations, alone.iterations)
 
 
+def assert_solve_max_iter_cuts_the_runs_as_python_does(c, make_twin, x0, params=None) -> None:
+    """A first solve with cold_starts 4 and solve_max_iter ending inside its second run: the C
+    controller and the Python twin (``make_twin(**options)``) both stop there, at exactly
+    solve_max_iter iterations, and keep the first run's plan (the second cut short, the others
+    not made)."""
+    import numpy as np
+
+    def twin(**options):
+        t = make_twin(**options)
+        if params is not None:
+            t.set_parameters(params)
+        return t
+
+    free = twin(cold_starts=4, solve_max_iter=10**8)
+    each = [free.solve(x0, free.ocp.cold_guess(x0, g, free.params), cold=True)[1] for g in range(2)]
+    assert all(i.success for i in each) and each[1].iterations >= 4, each
+    budget = each[0].iterations + each[1].iterations // 2
+    print(f"runs of {[i.iterations for i in each]} iterations; solve_max_iter {budget}")
+    c.reset()
+    assert c.set_option("solve_max_iter", 0) == 23  # NHMPC_INVALID_OPTION: at least one iteration
+    assert c.set_option("cold_starts", 4) == 0 and c.set_option("solve_max_iter", budget) == 0
+    u, info = c(x0)
+    u_py, info_py = twin(cold_starts=4, solve_max_iter=budget)(x0)
+    assert info.success and info_py.success
+    assert info.iterations == info_py.iterations == budget
+    assert info_py.objective == pytest.approx(each[0].objective, rel=1e-12)
+    assert info.objective == pytest.approx(info_py.objective, rel=1e-7)
+    np.testing.assert_allclose(u, u_py, atol=1e-5)
+    unbounded = free(x0)[1]
+    assert unbounded.iterations > budget  # without the bound the solve makes all four runs
+
+
 NARROW_TRACK = """import dataclasses
 from nhcodegen.problems.pendulum import problem as pendulum
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, run_cli
+from conftest import REPO, assert_solve_max_iter_cuts_the_runs_as_python_does, run_cli
 from nhcodegen.bind import CController
 from test_naming import IPOPT_LOOKUPS
 
@@ -560,3 +560,49 @@ def test_cold_starts_keep_the_lowest_objective_as_python_does(nh_build, pendulum
             if start == worse:  # and the Python twin finds the worse minimum from x0 alone too
                 assert first[1][1].objective == pytest.approx(each[0].objective, rel=1e-8)
                 assert min(i.objective for i in each[1:]) < each[0].objective - 1.0
+
+
+def test_solve_max_iter_bounds_the_runs_of_a_solve_as_python_does(nh_build, pendulum):
+    """solve_max_iter bounds the IPOPT iterations of one solve over all its runs, in C and in the
+    Python twin alike (the pendulum nh-soft from a robustness start; the quadrotor with parameters
+    in test_parameters.py)."""
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.models import controller_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    print(f"seed {COLD_SEED}")
+    ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
+    with CController(nh_build) as c:
+        assert c.manifest["ocp"]["runtime_defaults"]["solve_max_iter"] == 200
+        assert_solve_max_iter_cuts_the_runs_as_python_does(
+            c, lambda **o: PythonMPC(ocp, warm_start="primal-dual", **o), initial_states(pendulum, 100, COLD_SEED)[5])
+
+
+@pytest.mark.parametrize("build", ["nh_build", "nh_hard_build"])
+def test_solve_max_iter_holds_over_warm_runs_and_re_seeds_and_leaves_no_cap_behind(build, pendulum, request):
+    """A loop that re-seeds (seed 0, start 0), with solve_max_iter below max_iter: every solve,
+    warm run and re-seed (and, for nh, its lazy tail rows' two solves) together, within the bound,
+    where without it solves run past it; then the bound back at 200 and a reset give the loop of a
+    new handle, bit for bit (no run's cap is left in IPOPT)."""
+    from nhcodegen.robustness import initial_states
+    from nhcodegen.simulate import run_closed_loop
+
+    build_dir, bound = request.getfixturevalue(build), 25
+    print(f"seed {COLD_SEED}")
+    x0 = initial_states(pendulum, 1, COLD_SEED)[0]
+
+    def loop(c):
+        return run_closed_loop(pendulum, c, steps=20, x_init=x0, stop_on_failure=False)
+
+    with CController(build_dir) as fresh:
+        free = loop(fresh)
+    assert free.iterations.max() > bound
+    with CController(build_dir) as c:
+        assert c.set_option("solve_max_iter", bound) == 0
+        bounded = loop(c)
+        assert bounded.iterations.max() <= bound and (bounded.iterations == bound).any()
+        assert c.set_option("solve_max_iter", 200) == 0
+        again = loop(c)
+    np.testing.assert_array_equal(again.states, free.states)
+    np.testing.assert_array_equal(again.iterations, free.iterations)

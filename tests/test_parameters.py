@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from conftest import REPO, _build, run_cli, shared
+from conftest import REPO, _build, assert_solve_max_iter_cuts_the_runs_as_python_does, run_cli, shared
 from nhcodegen.errors import NhError, ProblemError
 from nhcodegen.parameters import parse_schedule
 from nhcodegen.problem import Problem, load_problem
@@ -489,6 +489,25 @@ def test_cold_starts_on_a_two_input_model_with_parameters(quad_nh):
             assert info_c.success and info_py.success
             assert info_c.objective == pytest.approx(info_py.objective, rel=1e-7), x0
             np.testing.assert_allclose(u_c, u_py, atol=1e-5)
+
+
+def test_solve_max_iter_on_a_two_input_model_with_parameters_equals_python(quad_nh):
+    """The quadrotor at set parameters: solve_max_iter ends a cold solve inside its second run in
+    C and in the Python twin alike."""
+    from nhcodegen.bind import CController
+    from nhcodegen.controllers import PythonMPC
+    from nhcodegen.network import load_network
+    from nhcodegen.ocp import OCP, OCPSpec
+    from nhcodegen.robustness import initial_states
+
+    print(f"seed {SEED}")
+    quad, work, report = quad_nh
+    ocp = OCP(quad, OCPSpec("nh", 6, 14), load_network(report["best"]))
+    p = np.array([1.2, 0.45])
+    with CController(work / "nh") as c:
+        c.set_parameters(p)
+        assert_solve_max_iter_cuts_the_runs_as_python_does(
+            c, lambda **o: PythonMPC(ocp, warm_start="primal-dual", **o), initial_states(quad, 1, SEED)[0], p)
 
 
 def test_reseed_on_a_two_input_model_with_parameters_equals_python(quad_nh):
