@@ -31,6 +31,7 @@ import sys
 import sysconfig
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -424,11 +425,13 @@ class CController:
             raise NhError(f"state has {x.size} values, the controller needs {self.nx}")
         self.ffi.memmove(self._x, x.tobytes(), x.nbytes)
         with _SOLVE_LOCK:
+            cpu0 = time.thread_time()
             status = self.api.fn("solve")(self.handle, self._x, self._u, self._info)
+            cpu = time.thread_time() - cpu0
         u = np.frombuffer(self.ffi.buffer(self._u), dtype=float).copy()
         info = self._info
         return u, SolveInfo(success=status in SUCCESS, status=self.status_name(status), iterations=int(info.iterations),
-                            solve_time=float(info.solve_time), objective=float(info.objective))
+                            solve_time=float(info.solve_time), objective=float(info.objective), cpu_time=cpu)
 
     def _seconds(self, accessor: str) -> float:
         if not self.api.has(accessor):  # a build from before this accessor

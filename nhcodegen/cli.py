@@ -190,11 +190,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="build/robustness", help="directory for the C builds and the per-start records")
     p.add_argument("--records", default=None, help="per-start records, one JSON line per start and controller (default: OUTPUT/records.jsonl)")
     p.add_argument("--max-wall-time", type=float, default=None, help="per-solve wall-clock limit [s] (as firmware would set it)")
+    p.add_argument("--timing-runs", type=int, default=1,
+                   help="run each closed loop this many times (checked to make the same solves) and time each solve "
+                        "as its fastest run: what the solve costs, without the times the machine held the process")
     p.add_argument("--cold-starts", type=int, default=None,
                    help="starting points of each loop's first solve, the best kept (the runtime option cold_starts; default: its default, 1)")
     p.add_argument("--reseed-starts", type=int, default=None,
                    help="starting points of a re-seeded warm solve, for every controller of the run (the runtime option "
                         "reseed_starts, 0: no re-seed; default: each controller's own, 2 with a network, 0 without)")
+    p.add_argument("--solve-max-iter", type=int, default=None,
+                   help="IPOPT iterations of one solve over all its runs, for every controller of the run (the runtime "
+                        "option solve_max_iter; default: its default, 200)")
     _add_param(p, "every run (default for a problem with parameters: constant values drawn from their box with each start)")
     p.add_argument("--json", action="store_true", help="print the result (with every run) as JSON")
 
@@ -538,7 +544,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 @command("robustness")
 def cmd_robustness(args: argparse.Namespace) -> int:
     from .problem import load_problem
-    from .robustness import build_specs, format_table, run
+    from .robustness import build_specs, check_timing_runs, format_table, run
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     from .variants import OPTIMISING as allowed
@@ -552,9 +558,13 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise NhError(f"--workers {args.workers}: must be a positive integer")
     if args.max_wall_time is not None and not args.max_wall_time > 0:
         raise NhError(f"--max-wall-time {args.max_wall_time}: must be a positive number of seconds")
+    check_timing_runs(args.timing_runs)
+    if args.timing_runs > 1 and args.max_wall_time is not None:
+        raise NhError(f"--timing-runs {args.timing_runs}: drop --max-wall-time (under a time limit each run's solves "
+                      "depend on the machine, so the runs differ)")
     from .options import BY_NAME as OPTIONS
 
-    for flag, name in (("--cold-starts", "cold_starts"), ("--reseed-starts", "reseed_starts")):
+    for flag, name in (("--cold-starts", "cold_starts"), ("--reseed-starts", "reseed_starts"), ("--solve-max-iter", "solve_max_iter")):
         value = getattr(args, name)
         if value is not None and not OPTIONS[name].accepts(value):
             raise NhError(f"{flag} {value}: must be an {OPTIONS[name].range_text()}")
@@ -565,11 +575,11 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     backends = ["c", "python"] if args.backend == "both" else [args.backend]
     out = Path(args.output)
     specs = build_specs(problem, args.problem, names, backends, out, args.model, args.max_wall_time,
-                        cold_starts=args.cold_starts, reseed_starts=args.reseed_starts)
+                        cold_starts=args.cold_starts, reseed_starts=args.reseed_starts, solve_max_iter=args.solve_max_iter)
     records = Path(args.records) if args.records else out / "records.jsonl"
     r = run(problem, specs, problem_spec=args.problem, starts=args.starts, seed=args.seed, steps=args.steps,
             workers=args.workers, progress=_progress(args), records=records, scheduler=args.scheduler,
-            schedule=schedule)
+            schedule=schedule, timing_runs=args.timing_runs)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
 

@@ -65,6 +65,7 @@ class ControllerSpec:
     max_wall_time: float | None = None  # per-solve wall-clock limit [s]
     cold_starts: int | None = None  # starting points of a solve with no plan (None: the option's default)
     reseed_starts: int | None = None  # starting points of a re-seeded warm solve (None: the controller's default)
+    solve_max_iter: int | None = None  # IPOPT iterations of one solve over all its runs (None: the option's default)
 
     @property
     def label(self) -> str:
@@ -77,7 +78,8 @@ class ControllerSpec:
             c = CController(self.build_dir)
             if self.max_wall_time is not None and c.set_option("max_wall_time", self.max_wall_time) != 0:
                 raise NhError(f"--max-wall-time {self.max_wall_time}: must be a positive number of seconds")
-            for name, value in (("cold_starts", self.cold_starts), ("reseed_starts", self.reseed_starts)):
+            for name, value in (("cold_starts", self.cold_starts), ("reseed_starts", self.reseed_starts),
+                                ("solve_max_iter", self.solve_max_iter)):
                 if value is not None and c.set_option(name, value) != 0:
                     raise NhError(f"--{name.replace('_', '-')} {value}: must be an {OPTIONS[name].range_text()}")
             return c
@@ -90,7 +92,8 @@ class ControllerSpec:
         # the C controller's warm start (its default): --backend both then compares one algorithm, whose
         # local solution where a solve is nearly infeasible depends on the duals it starts from
         return PythonMPC(OCP(problem, OCPSpec(self.controller, self.horizon, self.tail), network, ipopt_options=extra),
-                         warm_start="primal-dual", cold_starts=self.cold_starts, reseed_starts=self.reseed_starts)
+                         warm_start="primal-dual", cold_starts=self.cold_starts, reseed_starts=self.reseed_starts,
+                         solve_max_iter=self.solve_max_iter)
 
 
 def initial_states(problem, starts: int, seed: int) -> np.ndarray:
@@ -109,9 +112,25 @@ def initial_parameters(problem, starts: int, seed: int) -> np.ndarray | None:
     return rng.uniform(problem.p_lb, problem.p_ub, size=(starts, problem.n_p))
 
 
-def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None) -> dict[str, Any]:
-    """One closed loop from x0 (continuing past failures) under the parameter schedule; its record."""
+def check_timing_runs(timing_runs) -> None:
+    if isinstance(timing_runs, bool) or not isinstance(timing_runs, (int, np.integer)) or timing_runs < 1:
+        raise NhError(f"--timing-runs {timing_runs}: must be a positive integer")
+
+
+def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None, timing_runs: int = 1) -> dict[str, Any]:
+    """One closed loop from x0 (continuing past failures) under the parameter schedule; its record.
+    With ``timing_runs`` R > 1 the loop runs R times, which must make the same solves, and each
+    solve is timed as its fastest run."""
+    check_timing_runs(timing_runs)
     r = run_closed_loop(problem, controller, steps=steps, x_init=x0, stop_on_failure=False, schedule=schedule)
+    for _ in range(timing_runs - 1):
+        again = run_closed_loop(problem, controller, steps=steps, x_init=x0, stop_on_failure=False, schedule=schedule)
+        if not (np.array_equal(again.states, r.states, equal_nan=True) and again.statuses == r.statuses
+                and np.array_equal(again.iterations, r.iterations)):
+            raise NhError(f"{controller.name} [{controller.backend}]: two closed loops from x0 = {x0.tolist()} made "
+                          "different solves, so their times cannot be compared; run with --timing-runs 1")
+        r = dataclasses.replace(r, solve_time=np.minimum(r.solve_time, again.solve_time),
+                                solve_cpu_time=np.minimum(r.solve_cpu_time, again.solve_cpu_time))
     causes = [cause(s) for s in r.statuses]
     ok = np.array([c is None for c in causes])
     after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
@@ -125,6 +144,7 @@ def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None) ->
             "max_state_violation_after_success": float(after_success.max(initial=0.0)),
             "final_state_norm": final, "stabilised": bool(final < STABLE_TOL), "cost": r.cost,
             "max_solve_ms": float(r.solve_time.max(initial=0.0) * 1e3),
+            "max_solve_cpu_ms": float(r.solve_cpu_time.max(initial=0.0) * 1e3),
             "max_failed_solve_ms": float(r.solve_time[~ok].max(initial=0.0) * 1e3),
             "max_iterations_success": int(r.iterations[ok].max(initial=0)),
             "max_iterations_failed": int(r.iterations[~ok].max(initial=0)),
@@ -134,12 +154,13 @@ def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None) ->
 _W: dict[str, Any] = {}
 
 
-def _init(problem_spec: str, specs: Sequence[ControllerSpec], x0s: np.ndarray, steps: int, p0s, schedule_steps, queue) -> None:
+def _init(problem_spec: str, specs: Sequence[ControllerSpec], x0s: np.ndarray, steps: int, p0s, schedule_steps,
+          timing_runs, queue) -> None:
     from .problem import load_problem
 
     problem = load_problem(problem_spec)
     _W.update(problem=problem, controllers=[s.make(problem) for s in specs], x0s=x0s, steps=steps, queue=queue,
-              p0s=p0s, schedule_steps=schedule_steps)
+              p0s=p0s, schedule_steps=schedule_steps, timing_runs=timing_runs)
 
 
 def _schedule_of(i: int):
@@ -155,7 +176,8 @@ def _schedule_of(i: int):
 def _run_job(i: int) -> list[dict[str, Any]]:
     out = []
     for ctrl in _W["controllers"]:
-        out.append({"start": i, **run_start(_W["problem"], ctrl, _W["x0s"][i], _W["steps"], _schedule_of(i))})
+        out.append({"start": i, **run_start(_W["problem"], ctrl, _W["x0s"][i], _W["steps"], _schedule_of(i),
+                                            _W["timing_runs"])})
         if _W["queue"] is not None:
             _W["queue"].put(1)
     return out
@@ -175,6 +197,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "inputs_always_in_bounds": all(r["max_input_violation"] <= BOUND_TOLERANCE for r in runs),
         "states_in_bounds_after_success": all(r["max_state_violation_after_success"] <= BOUND_TOLERANCE for r in runs),
         "max_solve_ms": max(r["max_solve_ms"] for r in runs),
+        "max_solve_cpu_ms": max(r["max_solve_cpu_ms"] for r in runs),
         "max_failed_solve_ms": max(r["max_failed_solve_ms"] for r in runs),
         "max_iterations_success": max(r["max_iterations_success"] for r in runs),
         "max_iterations_failed": max(r["max_iterations_failed"] for r in runs),
@@ -184,12 +207,15 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendulum", starts: int = 100, seed: int = 0,
         steps: int | None = None, workers: int | None = None, progress: bool = False,
-        records: str | Path | None = None, scheduler: str | None = None, schedule=None) -> dict[str, Any]:
+        records: str | Path | None = None, scheduler: str | None = None, schedule=None,
+        timing_runs: int = 1) -> dict[str, Any]:
     """Every controller from every start; ``records``: JSON lines file, one line per (start, controller);
-    ``schedule``: one parameter schedule for every start (default: parameters drawn per start).
+    ``schedule``: one parameter schedule for every start (default: parameters drawn per start);
+    ``timing_runs``: each loop's runs, each solve timed as its fastest (run_start).
     The starts run on ``workers`` local processes or on the Dask cluster at ``scheduler``."""
     from .parallel import open_runner, progress_bar
 
+    check_timing_runs(timing_runs)
     x0s = initial_states(problem, starts, seed)
     schedule_steps = () if schedule is None else schedule.steps
     p0s = initial_parameters(problem, starts, seed) if not schedule_steps else None
@@ -199,7 +225,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
     with progress_bar(progress, starts * len(names), "robustness", "run") as bar, open_runner(workers, scheduler) as runner:
         workers, where = runner.workers, runner.description
         results = runner.map(_run_job, range(starts), initializer=_init,
-                             initargs=(problem_spec, [specs[n] for n in names], x0s, steps, p0s, schedule_steps),
+                             initargs=(problem_spec, [specs[n] for n in names], x0s, steps, p0s, schedule_steps, timing_runs),
                              on_message=bar.update if bar else None)
     per = {name: [res[j] for res in results] for j, name in enumerate(names)}
     if records is not None:
@@ -211,6 +237,7 @@ def run(problem, specs: dict[str, ControllerSpec], *, problem_spec: str = "pendu
         write_text_atomic(Path(records), "\n".join(lines) + "\n")
     table = {name: summarise(runs) for name, runs in per.items()}
     return {"problem": problem.name, "starts": starts, "seed": seed, "steps": steps, "workers": workers, "runner": where,
+            "timing_runs": timing_runs,
             **({} if not problem.n_p else {"parameters": "schedule " + ", ".join(f"{n}={v:g}@{t:g}" for t, n, v in schedule_steps)
                                            if schedule_steps else "drawn per start from the box"}),
             "bound_tolerance": BOUND_TOLERANCE, "stable_tol": STABLE_TOL, "table": table,
@@ -237,12 +264,12 @@ def format_table(r: dict[str, Any]) -> str:
              + (r["runner"] if r.get("runner", "").startswith("Dask") else f"{r['workers']} worker(s)")
              + (f"; parameters {r['parameters']}" if r.get("parameters") else ""),
              f"{'controller':<28}{'feasible':>9}{'stabilised':>11}{'median J':>10}  failed solves by cause:{causes}"
-             f"{'max ms':>8}{'fail ms':>8}{'it ok':>6}  bounds held"]
+             f"{'max ms':>8}{'cpu ms':>8}{'fail ms':>8}{'it ok':>6}  bounds held"]
     for name, t in r["table"].items():
         held = t["inputs_always_in_bounds"] and t["states_in_bounds_after_success"]
         counts = "".join(f"{t['failed_solves'][c]:>7d}" for c in CAUSES)
         lines.append(f"{name:<28}{100 * t['feasible_rate']:>8.0f}%{100 * t['stabilised_rate']:>10.0f}%"
-                     f"{t['median_cost']:>10.4g}  {'':23}{counts}{t['max_solve_ms']:>8.1f}"
+                     f"{t['median_cost']:>10.4g}  {'':23}{counts}{t['max_solve_ms']:>8.1f}{t['max_solve_cpu_ms']:>8.1f}"
                      f"{t['max_failed_solve_ms']:>8.1f}{t['max_iterations_success']:>6d}  {held}")
     for name, a in r["agreement"].items():
         lines.append(f"{name}: Python and C stabilise {'the same starts' if a['same_stabilised_set'] else 'different starts'}"
@@ -250,7 +277,11 @@ def format_table(r: dict[str, Any]) -> str:
     lines.append(f"feasible: no failed solve in the run; stabilised: final |x|_inf < {r['stable_tol']:g}; "
                  f"J summed over all steps. Bounds held: inputs in the box always, the plant state after a "
                  f"successful solve in the state box (tolerance {r['bound_tolerance']:g}). "
-                 "Failed solves are counted over all starts; 'it ok' is the most iterations of a successful solve.")
+                 "Failed solves are counted over all starts; 'it ok' is the most iterations of a successful solve. "
+                 "'max ms' is the longest solve on the wall clock, 'cpu ms' the most CPU time the solving thread "
+                 "used in one solve (the wall clock also counts the time the machine held the thread)"
+                 + (f", each solve timed as its fastest of {r['timing_runs']} runs of the same loop."
+                    if r.get("timing_runs", 1) > 1 else "."))
     if r.get("records"):
         lines.append(f"per-start records: {r['records']}")
     return "\n".join(lines)
@@ -259,7 +290,7 @@ def format_table(r: dict[str, Any]) -> str:
 def build_specs(problem, problem_spec: str, names: list[str], backends: list[str], out_dir: Path,
                 model: str | None = None, max_wall_time: float | None = None,
                 horizons: tuple[int, int] | None = None, cold_starts: int | None = None,
-                reseed_starts: int | None = None) -> dict[str, ControllerSpec]:
+                reseed_starts: int | None = None, solve_max_iter: int | None = None) -> dict[str, ControllerSpec]:
     """A spec per (controller, backend), with the problem's horizons (``horizons``: the network
     controllers' (M, tail) instead, those of their network); C controllers are built here."""
     from .bind import compile_module
@@ -280,6 +311,6 @@ def build_specs(problem, problem_spec: str, names: list[str], backends: list[str
                 build(BuildSettings(name, h, t, problem_spec, net), build_dir)
                 compile_module(build_dir)  # once here, not in every worker
                 build_dir = str(build_dir.absolute())  # workers (a cluster's too) may run elsewhere
-            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time, cold_starts, reseed_starts)
+            s = ControllerSpec(name, h, t, backend, build_dir, net, max_wall_time, cold_starts, reseed_starts, solve_max_iter)
             specs[s.label] = s
     return specs

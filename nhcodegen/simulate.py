@@ -61,6 +61,9 @@ class ClosedLoop:
     statuses: list[str]
     first_failure_step: int | None
     parameters: np.ndarray | None = None  # (steps_taken + 1, n_p): in force at x_0 .. x_T (problems with parameters)
+    # (attempted,) seconds of the solving thread's CPU time per solve (SolveInfo.cpu_time): the wall
+    # clock of solve_time also counts the time the machine held the thread
+    solve_cpu_time: np.ndarray | None = None
 
     @property
     def steps_taken(self) -> int:
@@ -145,7 +148,7 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
     params = schedule.at(0.0)
     if params is not None:
         controller.set_parameters(params)
-    states, inputs, times, iters, statuses = [x.copy()], [], [], [], []
+    states, inputs, times, cpu_times, iters, statuses = [x.copy()], [], [], [], [], []
     in_force = [params]
     failure = None
     with progress_bar(progress, steps, f"{controller.name} [{controller.backend}]", "step", leave=False) as bar:
@@ -155,6 +158,7 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
                 params = now
                 controller.set_parameters(params)
             u, info = controller(x)
+            cpu_times.append(info.cpu_time)
             times.append(info.solve_time)
             iters.append(info.iterations)
             statuses.append(info.status)
@@ -171,4 +175,4 @@ def run_closed_loop(problem: Problem, controller: Controller, *, steps: int | No
                 bar.update()
     return ClosedLoop(problem, controller.name, controller.backend, steps, np.array(states),
                       np.array(inputs).reshape(-1, problem.nu), np.array(times), np.array(iters, dtype=int),
-                      statuses, failure, None if params is None else np.array(in_force))
+                      statuses, failure, None if params is None else np.array(in_force), np.array(cpu_times))

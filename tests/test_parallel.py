@@ -89,6 +89,6 @@ def test_datagen_train_robustness_on_a_cluster_equal_local(cluster, tmp_path):
             if k != "metadata":
                 np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert rd["runner"].startswith(f"Dask cluster at {cluster}") and rl["runner"].startswith("local processes")
-    timing = ("max_solve_ms", "max_failed_solve_ms")
+    timing = ("max_solve_ms", "max_solve_cpu_ms", "max_failed_solve_ms")
     strip = lambda runs: [{k: v for k, v in run.items() if k not in timing} for run in runs]  # noqa: E731
     assert {n: strip(v) for n, v in rl["runs"].items()} == {n: strip(v) for n, v in rd["runs"].items()}

@@ -49,7 +49,9 @@ def test_records_and_table_of_c_controllers(nh_build, pendulum, tmp_path):
             assert run["stabilised"] == (run["final_state_norm"] < robustness.STABLE_TOL)
             assert sum(run["failures_by_cause"].values()) == run["failures"]
             assert run["feasible"] == (run["failures"] == 0) == (run["first_failure_cause"] is None)
+            assert run["max_solve_cpu_ms"] > 0.0  # every solve is timed on the thread's CPU clock too
         assert t["median_cost"] == pytest.approx(np.median([run["cost"] for run in runs]))
+        assert t["max_solve_cpu_ms"] == max(run["max_solve_cpu_ms"] for run in runs)
         assert t["stabilised_rate"] == np.mean([run["stabilised"] for run in runs])
         assert t["failed_solves"] == {c: sum(run["failures_by_cause"][c] for run in runs) for c in robustness.CAUSES}
         assert t["inputs_always_in_bounds"] and t["states_in_bounds_after_success"], name
@@ -121,3 +123,55 @@ def test_reseed_starts_reaches_both_backends(nh_build, pendulum, tmp_path):
     p = run_cli("robustness", "--reseed-starts", 5, "--starts", 2, "-o", out)
     assert p.returncode == 1 and not out.exists()
     assert p.stderr.strip().splitlines()[-1] == "nhcodegen robustness: error: --reseed-starts 5: must be an integer in [0, 4]"
+
+
+def test_timing_runs_time_each_solve_as_its_fastest_run_of_the_same_loop(nh_build, pendulum, tmp_path, monkeypatch):
+    """--timing-runs R: the loop runs R times and each solve is timed as its fastest run, so the
+    record equals a single run's but for times no longer than that run's; a controller whose runs
+    part is refused, and so is R > 1 under a time limit."""
+    from conftest import run_cli
+
+    from nhcodegen.bind import CController
+    from nhcodegen.errors import NhError
+
+    print(f"seed {SEED}")
+    x0 = robustness.initial_states(pendulum, 1, SEED)[0]
+    timing = ("max_solve_ms", "max_solve_cpu_ms", "max_failed_solve_ms")
+    with CController(nh_build) as c:
+        once = robustness.run_start(pendulum, c, x0, 20)
+        calls = []
+        loop = robustness.run_closed_loop
+
+        def loop_and_keep(*args, **kwargs):
+            calls.append(loop(*args, **kwargs))
+            return calls[-1]
+
+        with monkeypatch.context() as m:
+            m.setattr(robustness, "run_closed_loop", loop_and_keep)
+            thrice = robustness.run_start(pendulum, c, x0, 20, timing_runs=3)
+        assert len(calls) == 3 and {k: v for k, v in thrice.items() if k not in timing} == \
+            {k: v for k, v in once.items() if k not in timing}
+        for clock, key in (("solve_time", "max_solve_ms"), ("solve_cpu_time", "max_solve_cpu_ms")):
+            fastest = np.min([getattr(r, clock) for r in calls], axis=0)
+            assert thrice[key] == pytest.approx(fastest.max() * 1e3) and fastest.max() <= getattr(calls[0], clock).max()
+            assert (fastest > 0).all()  # every solve timed on both clocks
+        with pytest.raises(NhError, match="--timing-runs 0: must be a positive integer"):
+            robustness.run_start(pendulum, c, x0, 5, timing_runs=0)
+
+        class Drifting:  # a controller whose second loop differs from its first
+            name, backend, loops = "drifting", "c", 0
+
+            def reset(self):
+                self.loops += 1
+                c.reset()
+
+            def __call__(self, x):
+                u, info = c(x)
+                return u + 1e-3 * (self.loops > 1), info
+
+        with pytest.raises(NhError, match="made different solves"):
+            robustness.run_start(pendulum, Drifting(), x0, 5, timing_runs=2)
+    out = tmp_path / "rob"
+    p = run_cli("robustness", "--timing-runs", 2, "--max-wall-time", 0.02, "--starts", 2, "-o", out)
+    assert p.returncode == 1 and not out.exists()
+    assert "--timing-runs 2: drop --max-wall-time" in p.stderr.strip().splitlines()[-1]
