@@ -152,3 +152,40 @@ def load_network(path: str | Path, *, kind: str | None = None, n_in: int | None 
     if n_out is not None and net.n_out != n_out:
         raise NetworkFileError(f"{where}: gives {net.n_out} outputs, this horizon needs {n_out} (check --horizon/--tail against the network's M={meta.get('horizon')}, tail={meta.get('tail')})")
     return net
+
+
+def _block_diagonal(blocks: list[np.ndarray]) -> np.ndarray:
+    out = np.zeros((sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)))
+    row = col = 0
+    for b in blocks:
+        out[row:row + b.shape[0], col:col + b.shape[1]] = b
+        row, col = row + b.shape[0], col + b.shape[1]
+    return out
+
+
+def average(nets: list[MLP]) -> MLP:
+    """One MLP whose output is the mean of the networks' outputs, exactly: their first layers
+    stacked, the hidden layers block-diagonal, the last layer the mean of theirs. They must
+    share kind, layer count, input and output sizes and scaling (networks trained on one data
+    set do). The result's metadata is the first network's, with its hidden widths and
+    ``average_of``, the digests of the networks averaged."""
+    if not nets:
+        raise NetworkFileError("average of no networks: name at least one")
+    first = nets[0]
+    for n in nets[1:]:
+        same = (n.kind == first.kind and len(n.weights) == len(first.weights) and n.n_in == first.n_in
+                and n.n_out == first.n_out
+                and all(np.array_equal(getattr(n, k), getattr(first, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")))
+        if not same:
+            raise NetworkFileError(f"network {n.digest()[:8]}: its kind, layers, sizes or scaling differ from network "
+                                   f"{first.digest()[:8]}'s; average networks trained on the same data only")
+    k, last = len(nets), len(first.weights) - 1
+    weights = [np.vstack([n.weights[0] for n in nets])] if last > 0 else []
+    biases = [np.concatenate([n.biases[0] for n in nets])] if last > 0 else []
+    for j in range(1, last):
+        weights.append(_block_diagonal([n.weights[j] for n in nets]))
+        biases.append(np.concatenate([n.biases[j] for n in nets]))
+    weights.append(np.hstack([n.weights[last] for n in nets]) / k)
+    biases.append(np.mean([n.biases[last] for n in nets], axis=0))
+    meta = dict(first.metadata, hidden=[w.shape[0] for w in weights[:-1]], average_of=[n.digest() for n in nets])
+    return MLP(weights, biases, first.in_mean, first.in_std, first.out_mean, first.out_std, meta)

@@ -41,6 +41,42 @@ def test_casadi_rebuild_matches_torch_to_1e10():
     np.testing.assert_allclose(net(pts), ref, rtol=0, atol=1e-10)
 
 
+def test_average_is_the_mean_of_the_networks_and_the_script_writes_it(tmp_path):
+    """network.average (and scripts/average_networks.py) gives one MLP whose value is the mean of
+    the networks' at every input, in numpy and in CasADi; networks of another scaling are refused
+    and nothing is written."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    from nhcodegen.network import average
+
+    seed = 3
+    print(f"seeds 0-2 (networks), {seed} (inputs)")
+    first = _random_mlp(seed=0)
+    nets = [first] + [dataclasses.replace(_random_mlp(seed=s), in_mean=first.in_mean, in_std=first.in_std,
+                                          out_mean=first.out_mean, out_std=first.out_std) for s in (1, 2)]
+    x = np.random.default_rng(seed).normal(size=(20, 4)) * 2
+    mean = np.mean([n(x) for n in nets], axis=0)
+    avg = average(nets)
+    assert avg.metadata["hidden"] == [96, 96, 96] and avg.metadata["average_of"] == [n.digest() for n in nets]
+    np.testing.assert_allclose(avg(x), mean, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(avg.casadi_function()(x[0])).ravel(), mean[0], atol=1e-12)
+    assert np.abs(mean - first(x)).max() > 0.1  # the others do count
+    paths = [n.save(tmp_path / f"n{i}.npz") for i, n in enumerate(nets)]
+    script = [sys.executable, str(REPO / "scripts" / "average_networks.py")]
+    done = subprocess.run([*script, str(tmp_path / "avg.npz"), *map(str, paths)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    saved = load_network(tmp_path / "avg.npz", kind="state")
+    np.testing.assert_allclose(saved(x), mean, atol=1e-12)
+    assert "scripts/average_networks.py" in saved.metadata["average_command"]
+    other = _random_mlp(seed=4).save(tmp_path / "other.npz")
+    refused = subprocess.run([*script, str(tmp_path / "bad.npz"), str(paths[0]), str(other)], capture_output=True, text=True)
+    assert refused.returncode == 1 and "scaling differ" in refused.stderr and not (tmp_path / "bad.npz").exists()
+
+
 def test_save_load_roundtrip_is_exact_and_deterministic(tmp_path):
     net = _random_mlp()
     a, b = net.save(tmp_path / "a.npz"), net.save(tmp_path / "b.npz")
