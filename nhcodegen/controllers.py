@@ -106,8 +106,9 @@ class PythonMPC:
         self._expand = expand
         # (from the last duals, max_iter): nlpsol; those of max_iter kept, the capped ones the most recent few
         self._solvers: collections.OrderedDict[tuple[bool, int], object] = collections.OrderedDict()
-        self.solver = self._solver(False, self.max_iter)
-        self.warm_solver = self._solver(True, self.max_iter) if warm_start == "primal-dual" else None
+        self._solver(False, self.max_iter)  # made here, so that the first solve's time is the solve's
+        if warm_start == "primal-dual":
+            self._solver(True, self.max_iter)
         self.params = None if not self.problem.n_p else self.problem.p_nominal.copy()
         self.reset()
 
@@ -151,7 +152,7 @@ class PythonMPC:
         args = dict(x0=w0, p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         cap = self.max_iter if max_iter is None else min(self.max_iter, max_iter)
         solver = self._solver(False, cap)
-        if self.warm_solver is not None and self.lam_x is not None and w_guess is not None and not cold:
+        if self.warm_start == "primal-dual" and self.lam_x is not None and w_guess is not None and not cold:
             lam_g0, lam_x0 = ocp.shift_duals(self.lam_g, self.lam_x)
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
             solver = self._solver(True, cap)

@@ -179,13 +179,15 @@ def average(nets: list[MLP]) -> MLP:
         if not same:
             raise NetworkFileError(f"network {n.digest()[:8]}: its kind, layers, sizes or scaling differ from network "
                                    f"{first.digest()[:8]}'s; average networks trained on the same data only")
-    k, last = len(nets), len(first.weights) - 1
-    weights = [np.vstack([n.weights[0] for n in nets])] if last > 0 else []
-    biases = [np.concatenate([n.biases[0] for n in nets])] if last > 0 else []
-    for j in range(1, last):
+    last = len(first.weights) - 1
+    weights = [np.vstack([n.weights[0] for n in nets])]
+    biases = [np.concatenate([n.biases[0] for n in nets])]
+    for j in range(1, last + 1):
         weights.append(_block_diagonal([n.weights[j] for n in nets]))
         biases.append(np.concatenate([n.biases[j] for n in nets]))
-    weights.append(np.hstack([n.weights[last] for n in nets]) / k)
-    biases.append(np.mean([n.biases[last] for n in nets], axis=0))
+    # every network's layers side by side, then their outputs averaged: one more (linear) layer
+    # folded into the last, so a network without hidden layers averages the same way
+    mean = np.hstack([np.eye(first.n_out)] * len(nets)) / len(nets)
+    weights[-1], biases[-1] = mean @ weights[-1], mean @ biases[-1]
     meta = dict(first.metadata, hidden=[w.shape[0] for w in weights[:-1]], average_of=[n.digest() for n in nets])
     return MLP(weights, biases, first.in_mean, first.in_std, first.out_mean, first.out_std, meta)

@@ -65,6 +65,9 @@ def test_average_is_the_mean_of_the_networks_and_the_script_writes_it(tmp_path):
     np.testing.assert_allclose(avg(x), mean, atol=1e-12)
     np.testing.assert_allclose(np.asarray(avg.casadi_function()(x[0])).ravel(), mean[0], atol=1e-12)
     assert np.abs(mean - first(x)).max() > 0.1  # the others do count
+    flat = [dataclasses.replace(_random_mlp(hidden=(), seed=s), in_mean=first.in_mean, in_std=first.in_std,
+                                out_mean=first.out_mean, out_std=first.out_std) for s in (0, 1)]
+    np.testing.assert_allclose(average(flat)(x), np.mean([n(x) for n in flat], axis=0), atol=1e-12)  # no hidden layer
     paths = [n.save(tmp_path / f"n{i}.npz") for i, n in enumerate(nets)]
     script = [sys.executable, str(REPO / "scripts" / "average_networks.py")]
     done = subprocess.run([*script, str(tmp_path / "avg.npz"), *map(str, paths)], capture_output=True, text=True)
