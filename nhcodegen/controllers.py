@@ -64,7 +64,7 @@ def safe_input(problem, plan: np.ndarray | None, failures: int) -> np.ndarray:
     return np.clip(np.nan_to_num(u, nan=0.0), problem.u_lb, problem.u_ub)
 
 
-def _accepted(sol, info: SolveInfo) -> bool:
+def accepted(sol, info: SolveInfo) -> bool:
     """Whether a solve's solution is a plan to take: solved and finite."""
     return info.success and bool(np.isfinite(np.asarray(sol["x"])).all())
 
@@ -192,7 +192,7 @@ class PythonMPC:
             sol, info = self._best_of(x, self.cold_starts)
         else:
             sol, info = self._warm_solve(x)
-        if not _accepted(sol, info):
+        if not accepted(sol, info):
             self.last_objective = None
             return self._fail(info)
         self.w_opt, self.failures, self.last_objective = np.asarray(sol["x"]).reshape(-1), 0, info.objective
@@ -206,7 +206,7 @@ class PythonMPC:
         sol, info = self.solve(x, self.warm_start_guess(x), max_iter=self.solve_max_iter)
         if self.last_objective is None:
             return sol, info
-        if _accepted(sol, info):
+        if accepted(sol, info):
             rose = info.objective > self.last_objective + self.reseed_rise
         else:
             rose = info.status not in TIME_LIMIT_STATUSES
@@ -234,7 +234,7 @@ class PythonMPC:
         iterations, elapsed, cpu = 0, 0.0, 0.0
         for sol, info in runs:
             iterations, elapsed, cpu = iterations + info.iterations, elapsed + info.solve_time, cpu + info.cpu_time
-            if _accepted(sol, info) and (best is None or info.objective < best[1].objective - margin):
+            if accepted(sol, info) and (best is None or info.objective < best[1].objective - margin):
                 best = (sol, info)
             first = first or (sol, info)
         sol, info = best or first

@@ -249,6 +249,14 @@ class OCP:
             cost += SOFT_TAIL_PENALTY * ca.sum1(ca.sqrt(v**2 + SOFT_TAIL_EPS**2) - SOFT_TAIL_EPS)
         return cost
 
+    def tail_objective(self, tail: np.ndarray, p: np.ndarray) -> float:
+        """The objective's terms of a tail of states (x_{M+1}..x_N stage by stage, any source: the
+        network's or a solved tail problem's) at the NLP's parameter ``p``."""
+        if self._net_cost is None or self.tail_function is None:
+            raise NhError(f"the {self.spec.controller} controller has no tail of predicted states")
+        args = [] if not self.problem.n_p else [np.asarray(p, dtype=float)]
+        return float(self._net_cost(np.asarray(tail, dtype=float).reshape(-1), *args))
+
     def _check_network(self) -> None:
         kind = NETWORK_KIND.get(self.spec.controller)
         if kind is None:

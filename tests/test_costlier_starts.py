@@ -1,0 +1,81 @@
+"""scripts/costlier_starts.py: why a network controller's closed loop costs more than the baseline's."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+
+from nhcodegen.problem import load_problem
+from nhcodegen.robustness import initial_parameters, initial_states
+
+SCRIPT = REPO / "scripts" / "costlier_starts.py"
+
+
+def _records(path, problem, seed, start, horizon, tail, costs=(2.0, 1.0)):
+    """The two records of one start as nhcodegen robustness writes them (only what the script reads)."""
+    x0 = initial_states(problem, start + 1, seed)[start]
+    p0 = initial_parameters(problem, start + 1, seed)
+    extra = {} if p0 is None else {"p0": p0[start].tolist()}
+    rows = [{"start": start, "controller": "nh-soft", "backend": "c", "horizon": horizon, "tail": tail, "model": None,
+             "x0": x0.tolist(), "cost": costs[0], **extra},
+            {"start": start, "controller": "baseline", "backend": "c", "horizon": horizon + tail, "tail": 0,
+             "model": None, "x0": x0.tolist(), "cost": costs[1], **extra}]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def _run(*argv):
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, argv)], capture_output=True, text=True, timeout=600)
+
+
+def test_a_first_solve_in_a_worse_minimum_is_named_with_its_numbers(tmp_path):
+    """Start 81 of seed 2 on the pendulum (shipped network, nh-soft): the first solve from x0 ends
+    at an NH objective far above the one it reaches from the baseline's plan, and the baseline's
+    plan priced with the true tail costs what the baseline's own solve does."""
+    seed = 2
+    print(f"seed {seed}")
+    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, 81, 8, 22, costs=(246.5, 99.8))
+    out = tmp_path / "why.json"
+    proc = _run(records, "--steps", 3, "--json", out)
+    assert proc.returncode == 0, proc.stderr
+    (found,) = json.loads(out.read_text())["starts"]
+    assert found["cause"] == "first solve" and found["step"] == 0
+    own, base = found["own_plan"], found["baseline_plan"]
+    assert found["nh_from_baseline_plan"] < 0.8 * own["nh_objective"]
+    assert abs(base["true_objective"] - found["baseline_objective"]) < 0.02 * found["baseline_objective"]
+    assert own["true_objective"] > base["true_objective"]  # the minimum it kept is the worse plan too
+    assert "first solve 1" in proc.stdout
+
+
+@pytest.mark.parametrize("model, horizon, tail", [("planar_quadrotor.py", 6, 14), ("pendulum_setpoint.py", 8, 22)])
+def test_the_prices_of_both_plans_on_a_model_with_two_inputs_or_parameters(tmp_path, model, horizon, tail):
+    """The two-input quadrotor (hover thrust as its reference input) and the setpoint pendulum (its
+    parameters drawn per start): with no tolerance the first step is reported, and the NH
+    objective the script prices the controller's plan at is the one its solver reported, so the
+    plan, its parameters and the network's tail are the controller's own."""
+    seed = 1
+    print(f"seed {seed}")
+    problem = load_problem(str(REPO / "examples" / "models" / model))
+    records = _records(tmp_path / "records.jsonl", problem, seed, 3, horizon, tail)
+    out = tmp_path / "why.json"
+    proc = _run(records, "--problem", REPO / "examples" / "models" / model, "--steps", 1, "--tol", 0, "--json", out)
+    assert proc.returncode == 0, proc.stderr
+    (found,) = json.loads(out.read_text())["starts"]
+    assert found["step"] == 0 and found["cause"] in ("first solve", "network error")
+    own, base = found["own_plan"], found["baseline_plan"]
+    assert own["nh_objective"] == pytest.approx(found["own_solver_objective"], rel=1e-9)
+    for plan in (own, base):
+        assert np.isfinite(plan["true_objective"]) and 0 < plan["network_tail"] < plan["nh_objective"]
+
+
+def test_records_without_a_baseline_are_refused_in_one_line(tmp_path):
+    records = tmp_path / "records.jsonl"
+    records.write_text(json.dumps({"start": 0, "controller": "nh-soft", "backend": "c", "horizon": 8, "tail": 22,
+                                   "model": None, "x0": [0, 3.1, 0, 0], "cost": 1.0}) + "\n")
+    proc = _run(records, "--json", tmp_path / "out.json")
+    assert proc.returncode == 1 and "run nhcodegen robustness --controllers nh-soft,baseline" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out.json").exists()
