@@ -52,7 +52,12 @@ CAUSES = ("first solve", "warm solve", "network error", "none within the steps")
 
 def read_pairs(records: Path, ratio: float, only: list[int] | None) -> list[tuple[dict, dict]]:
     """(network controller's record, baseline's record) of each start costing more than ratio x."""
-    rows = [json.loads(line) for line in records.read_text().splitlines() if line.strip()]
+    try:
+        rows = [json.loads(line) for line in records.read_text().splitlines() if line.strip()]
+    except OSError as exc:
+        raise NhError(f"{records}: cannot read it ({exc.strerror}); pass the records.jsonl of nhcodegen robustness") from None
+    except json.JSONDecodeError as exc:
+        raise NhError(f"{records}: line {exc.lineno} is not JSON; pass the records.jsonl of nhcodegen robustness") from None
     base = {r["start"]: r for r in rows if r["controller"] == "baseline"}
     nets = [r for r in rows if NETWORK_KIND.get(r["controller"]) == "state"]
     if not base or not nets:
@@ -167,14 +172,22 @@ def main(argv: list[str]) -> int:
     try:
         if args.steps < 1 or args.workers < 1 or not args.ratio > 0 or not args.tol >= 0:
             raise NhError("--steps and --workers must be at least 1, --ratio > 0 and --tol >= 0")
-        only = None if args.starts is None else [int(s) for s in args.starts.split(",")]
+        try:
+            only = None if args.starts is None else [int(s) for s in args.starts.split(",")]
+        except ValueError:
+            raise NhError(f"--starts {args.starts}: give comma-separated start numbers, e.g. --starts 3,81") from None
         pairs = read_pairs(args.records, args.ratio, only)
         if not pairs:
             raise NhError(f"{args.records}: no start costs more than {args.ratio} x the baseline's; lower --ratio")
         jobs = [(r, b, args.steps, args.tol) for r, b in pairs]
-        with Pool(min(args.workers, len(jobs)), initializer=_init, initargs=(args.problem, pairs[0])) as pool:
-            found = pool.map(_explain, jobs)
-    except (NhError, ValueError) as exc:
+        # here first: a bad problem or network is refused in one line, not in a worker's initializer
+        _init(args.problem, pairs[0])
+        if args.workers == 1 or len(jobs) == 1:
+            found = [_explain(job) for job in jobs]
+        else:
+            with Pool(min(args.workers, len(jobs)), initializer=_init, initargs=(args.problem, pairs[0])) as pool:
+                found = pool.map(_explain, jobs)
+    except NhError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"{len(found)} starts of {args.records} examined ({found[0]['controller']} against the baseline, "

@@ -79,3 +79,9 @@ def test_records_without_a_baseline_are_refused_in_one_line(tmp_path):
     proc = _run(records, "--json", tmp_path / "out.json")
     assert proc.returncode == 1 and "run nhcodegen robustness --controllers nh-soft,baseline" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out.json").exists()
+    both = _records(tmp_path / "both.jsonl", load_problem("pendulum"), 0, 0, 8, 22)
+    for argv, message in (([tmp_path / "none.jsonl"], "cannot read it"), ([both, "--starts", "3,x"], "--starts 3,x"),
+                          ([both, "--problem", tmp_path / "no_model.py"], "no such file")):
+        proc = _run(*argv, "--json", tmp_path / "out.json")
+        assert proc.returncode == 1 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "out.json").exists()
