@@ -6,7 +6,8 @@
 RECORDS: the per-start records of ``nhcodegen robustness`` run with a network controller (nh,
 nh-soft, nh-nobounds) and the baseline on the same starts. For every start where the network
 controller's J is above ``ratio`` times the baseline's, its Python twin (the robustness command's
-``--backend python`` controller) replays the closed loop from the record's x0. At each step the
+``--backend python`` controller) replays the closed loop from the record's x0 (at the record's
+parameters p0, held: a ``--param`` schedule of the run is not replayed). At each step the
 NH objective (the M stages plus the network's tail) at its own plan is set against:
 
 - the NH objective at the baseline's plan from the same state (its first M stages; the baseline
