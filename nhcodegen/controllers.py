@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from .network import MLP
-from .ocp import OCP, project_x0, x0_outside_box
+from .ocp import OCP, OCPSpec, project_x0, x0_outside_box
 from .options import check as check_option, defaults as option_defaults, ipopt_warm_start_options
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -244,12 +244,18 @@ class PythonMPC:
         return None if self.w_opt is None else self.ocp.states(self.w_opt, self.params)
 
 
+def tail_problem(problem, tail: int, gamma: float) -> "PythonMPC":
+    """The tail problem: ``tail`` stages from a given x_M, every one tightened by gamma (Phi_gamma's
+    last stages: Phi_gamma with M = 0, the problem that labels datagen's off-path samples). Its
+    optimum from x_M is what a state network is trained to predict there."""
+    return PythonMPC(OCP(problem, OCPSpec("phi_gamma", 0, tail, gamma)))
+
+
 def make_python_controller(problem, ctrl: str, horizon: int, tail: int, model: str | None, warm_start: str = "primal",
                            reseed_starts: int | None = None):
     """Any controller of the paper with the pure-Python backend; returns (controller, network).
     ``reseed_starts``: the runtime option of that name (None: its default)."""
     from .models import controller_network
-    from .ocp import OCPSpec
 
     network = controller_network(problem, ctrl, horizon, tail, model)
     if network is not None:

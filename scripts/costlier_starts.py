@@ -40,15 +40,23 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from nhcodegen.controllers import PythonMPC, accepted
+from nhcodegen.controllers import PythonMPC, accepted, tail_problem
 from nhcodegen.errors import NhError
-from nhcodegen.ocp import OCP, OCPSpec
 from nhcodegen.options import COLD_GUESSES
 from nhcodegen.problem import load_problem
 from nhcodegen.robustness import ControllerSpec
 from nhcodegen.variants import NETWORK_KIND
 
 CAUSES = ("first solve", "warm solve", "network error", "none within the steps")
+PESSIMISTIC, OPTIMISTIC = "pessimistic at the baseline's x_M", "optimistic at its own"
+
+
+def larger_error(own: dict[str, float], at_base: dict[str, float]) -> str:
+    """Which of the network's errors is larger where the NH objective prefers the truly worse plan:
+    its tail priced too high at the baseline's x_M, or too low at its own."""
+    too_high = at_base["nh_objective"] - at_base["true_objective"]
+    too_low = own["true_objective"] - own["nh_objective"]
+    return PESSIMISTIC if too_high > too_low else OPTIMISTIC
 
 
 def read_pairs(records: Path, ratio: float, only: list[int] | None) -> list[tuple[dict, dict]]:
@@ -84,11 +92,7 @@ class Replay:
         self.M = ocp.M
         self.objective = ca.Function("nh_objective", [ocp.w, ocp.p], [ocp.f])
         gamma = float(ocp.network.metadata.get("gamma", 0.0))
-        self.tail_problem = PythonMPC(OCP(problem, OCPSpec("phi_gamma", 0, ocp.spec.tail, gamma=gamma)))
-
-    def tail_terms(self, tail: np.ndarray, p: np.ndarray) -> float:
-        """The NH objective's terms of a tail of states (tail x nx)."""
-        return self.nh.ocp.tail_objective(tail.reshape(-1), p)
+        self.tail_problem = tail_problem(problem, ocp.spec.tail, gamma)
 
     def true_tail(self, x_M: np.ndarray, params) -> np.ndarray | None:
         """The tail problem's best optimum from x_M over the cold starting points (None: none solved)."""
@@ -107,9 +111,9 @@ class Replay:
         ocp = self.nh.ocp
         f = float(self.objective(w, p))
         xs = ocp.states(w, params)
-        net = self.tail_terms(xs[self.M + 1:], p)
+        net = ocp.tail_objective(xs[self.M + 1:], p)
         true_tail = self.true_tail(xs[self.M], params)
-        true = np.nan if true_tail is None else f - net + self.tail_terms(true_tail, p)
+        true = np.nan if true_tail is None else f - net + ocp.tail_objective(true_tail, p)
         return {"nh_objective": f, "network_tail": net, "true_objective": float(true)}
 
     def explain(self, net_record: dict, base_record: dict, steps: int, tol: float) -> dict:
@@ -138,6 +142,8 @@ class Replay:
             lower = accepted(sol, from_base) and from_base.objective < own["nh_objective"] - tol * abs(own["nh_objective"])
             truly_worse = own["true_objective"] > at_base["true_objective"] + tol * abs(at_base["true_objective"])
             if lower or truly_worse:
+                if not lower:
+                    out["larger_error"] = larger_error(own, at_base)
                 out.update(cause=("first solve" if t == 0 else "warm solve") if lower else "network error", step=t,
                            state=x.tolist(), own_plan=own, baseline_plan=at_base, own_solver_objective=info.objective,
                            nh_from_baseline_plan=from_base.objective if accepted(sol, from_base) else None,
@@ -205,10 +211,13 @@ def main(argv: list[str]) -> int:
             f"{q['nh_objective']:10.1f} / {q['true_objective']:8.1f} ({q['nh_objective'] - q['true_objective']:+8.1f})"
             for q in (o, b)))
     counts = {c: sum(f["cause"] == c for f in found) for c in CAUSES}
+    split = {e: sum(f.get("larger_error") == e for f in found) for e in (PESSIMISTIC, OPTIMISTIC)}
     print("by cause: " + ", ".join(f"{c} {n}" for c, n in counts.items()))
+    print("network errors by the larger error: " + ", ".join(f"{e} {n}" for e, n in split.items()))
     if args.json:
         args.json.write_text(json.dumps({"records": str(args.records), "ratio": args.ratio, "steps": args.steps,
-                                         "tol": args.tol, "counts": counts, "starts": found}, indent=1) + "\n")
+                                         "tol": args.tol, "counts": counts,
+                                         "network_errors_by_larger_error": split, "starts": found}, indent=1) + "\n")
     return 0
 
 

@@ -51,23 +51,15 @@ from nhcodegen.problem import load_problem
 _W: dict = {}
 
 
-def _tail_problem(problem, tail: int, gamma: float):
-    """The tail problem: T stages from a given x_M, every one tightened by gamma (Phi_gamma's
-    last T stages: Phi_gamma with M = 0, the problem that labels datagen's off-path samples)."""
-    from nhcodegen.controllers import PythonMPC
-    from nhcodegen.ocp import OCP, OCPSpec
-
-    return PythonMPC(OCP(problem, OCPSpec("phi_gamma", 0, tail, gamma)))
-
-
 def _init(problem_spec: str, nh_build: str, engine_build: str, steps: int, every: int, label_plan: bool,
           horizon: int, tail: int, gamma: float, queue) -> None:
     from nhcodegen.bind import CController
+    from nhcodegen.controllers import tail_problem
     from nhcodegen.dataset import CEngine
 
     problem = load_problem(problem_spec)
     _W.update(problem=problem, nh=CController(nh_build), engine=CEngine(engine_build), steps=steps, every=every,
-              M=horizon, tail_mpc=_tail_problem(problem, tail, gamma) if label_plan else None)
+              M=horizon, tail_mpc=tail_problem(problem, tail, gamma) if label_plan else None)
 
 
 def _schedule(problem, target, t: float | None = None, before=None):

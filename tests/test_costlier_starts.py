@@ -15,15 +15,17 @@ from nhcodegen.robustness import initial_parameters, initial_states
 SCRIPT = REPO / "scripts" / "costlier_starts.py"
 
 
-def _records(path, problem, seed, start, horizon, tail, costs=(2.0, 1.0)):
-    """The two records of one start as nhcodegen robustness writes them (only what the script reads)."""
-    x0 = initial_states(problem, start + 1, seed)[start]
-    p0 = initial_parameters(problem, start + 1, seed)
-    extra = {} if p0 is None else {"p0": p0[start].tolist()}
-    rows = [{"start": start, "controller": "nh-soft", "backend": "c", "horizon": horizon, "tail": tail, "model": None,
-             "x0": x0.tolist(), "cost": costs[0], **extra},
-            {"start": start, "controller": "baseline", "backend": "c", "horizon": horizon + tail, "tail": 0,
-             "model": None, "x0": x0.tolist(), "cost": costs[1], **extra}]
+def _records(path, problem, seed, starts, horizon, tail, costs=(2.0, 1.0)):
+    """The two records of each start as nhcodegen robustness writes them (only what the script reads)."""
+    x0s = initial_states(problem, max(starts) + 1, seed)
+    p0s = initial_parameters(problem, max(starts) + 1, seed)
+    rows = []
+    for start in starts:
+        extra = {} if p0s is None else {"p0": p0s[start].tolist()}
+        rows += [{"start": start, "controller": "nh-soft", "backend": "c", "horizon": horizon, "tail": tail, "model": None,
+                  "x0": x0s[start].tolist(), "cost": costs[0], **extra},
+                 {"start": start, "controller": "baseline", "backend": "c", "horizon": horizon + tail, "tail": 0,
+                  "model": None, "x0": x0s[start].tolist(), "cost": costs[1], **extra}]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return path
 
@@ -32,23 +34,32 @@ def _run(*argv):
     return subprocess.run([sys.executable, str(SCRIPT), *map(str, argv)], capture_output=True, text=True, timeout=600)
 
 
-def test_a_first_solve_in_a_worse_minimum_is_named_with_its_numbers(tmp_path):
-    """Start 81 of seed 2 on the pendulum (shipped network, nh-soft): the first solve from x0 ends
-    at an NH objective far above the one it reaches from the baseline's plan, and the baseline's
-    plan priced with the true tail costs what the baseline's own solve does."""
+def test_a_worse_minimum_and_a_network_error_are_named_with_their_numbers(tmp_path):
+    """Starts 81 and 23 of seed 2 on the pendulum (shipped network, nh-soft). At 81 the first solve
+    from x0 ends at an NH objective far above the one it reaches from the baseline's plan, and the
+    baseline's plan priced with the true tail costs what the baseline's own solve does. At 23 the
+    NH objective is lowest at the controller's plan, which is truly the worse one: the network
+    prices the baseline's tail far too high, its own a little too low."""
     seed = 2
     print(f"seed {seed}")
-    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, 81, 8, 22, costs=(246.5, 99.8))
+    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, [23, 81], 8, 22)
     out = tmp_path / "why.json"
-    proc = _run(records, "--steps", 3, "--json", out)
+    proc = _run(records, "--starts", "81,23", "--steps", 3, "--json", out)
     assert proc.returncode == 0, proc.stderr
-    (found,) = json.loads(out.read_text())["starts"]
-    assert found["cause"] == "first solve" and found["step"] == 0
-    own, base = found["own_plan"], found["baseline_plan"]
-    assert found["nh_from_baseline_plan"] < 0.8 * own["nh_objective"]
-    assert abs(base["true_objective"] - found["baseline_objective"]) < 0.02 * found["baseline_objective"]
+    found = {f["start"]: f for f in json.loads(out.read_text())["starts"]}
+    first, net = found[81], found[23]
+    assert first["cause"] == "first solve" and first["step"] == 0
+    own, base = first["own_plan"], first["baseline_plan"]
+    assert first["nh_from_baseline_plan"] < 0.8 * own["nh_objective"]
+    assert abs(base["true_objective"] - first["baseline_objective"]) < 0.02 * first["baseline_objective"]
     assert own["true_objective"] > base["true_objective"]  # the minimum it kept is the worse plan too
-    assert "first solve 1" in proc.stdout
+    assert net["cause"] == "network error" and net["step"] <= 2
+    own, base = net["own_plan"], net["baseline_plan"]
+    assert own["nh_objective"] < base["nh_objective"] and own["true_objective"] > base["true_objective"]
+    assert base["nh_objective"] - base["true_objective"] > own["true_objective"] - own["nh_objective"] > 0
+    assert net["larger_error"] == "pessimistic at the baseline's x_M"
+    assert "first solve 1, warm solve 0, network error 1" in proc.stdout
+    assert "pessimistic at the baseline's x_M 1, optimistic at its own 0" in proc.stdout
 
 
 @pytest.mark.parametrize("model, horizon, tail", [("planar_quadrotor.py", 6, 14), ("pendulum_setpoint.py", 8, 22)])
@@ -60,7 +71,7 @@ def test_the_prices_of_both_plans_on_a_model_with_two_inputs_or_parameters(tmp_p
     seed = 1
     print(f"seed {seed}")
     problem = load_problem(str(REPO / "examples" / "models" / model))
-    records = _records(tmp_path / "records.jsonl", problem, seed, 3, horizon, tail)
+    records = _records(tmp_path / "records.jsonl", problem, seed, [3], horizon, tail)
     out = tmp_path / "why.json"
     proc = _run(records, "--problem", REPO / "examples" / "models" / model, "--steps", 1, "--tol", 0, "--json", out)
     assert proc.returncode == 0, proc.stderr
@@ -79,7 +90,7 @@ def test_records_without_a_baseline_are_refused_in_one_line(tmp_path):
     proc = _run(records, "--json", tmp_path / "out.json")
     assert proc.returncode == 1 and "run nhcodegen robustness --controllers nh-soft,baseline" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out.json").exists()
-    both = _records(tmp_path / "both.jsonl", load_problem("pendulum"), 0, 0, 8, 22)
+    both = _records(tmp_path / "both.jsonl", load_problem("pendulum"), 0, [0], 8, 22)
     for argv, message in (([tmp_path / "none.jsonl"], "cannot read it"), ([both, "--starts", "3,x"], "--starts 3,x"),
                           ([both, "--problem", tmp_path / "no_model.py"], "no such file")):
         proc = _run(*argv, "--json", tmp_path / "out.json")
