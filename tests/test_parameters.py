@@ -355,16 +355,12 @@ def test_setpoint_step_response_of_the_shipped_network(setpoint, setpoint_nh_bui
 
 def test_dagger_tail_problem_gives_phi_gammas_tail(setpoint):
     """scripts/dagger.py labels a planned x_M with the optimum of its tail problem (Phi_gamma's last
-    T stages, all tightened): from the x_M of a Phi_gamma optimum it is that optimum's tail (the
-    principle of optimality), at a setpoint away from the nominal one. Seeded start."""
-    import importlib.util
-
-    from nhcodegen.controllers import PythonMPC
+    T stages, all tightened; controllers.tail_problem, which scripts/costlier_starts.py prices plans
+    with too): from the x_M of a Phi_gamma optimum it is that optimum's tail (the principle of
+    optimality), at a setpoint away from the nominal one. Seeded start."""
+    from nhcodegen.controllers import PythonMPC, tail_problem
     from nhcodegen.ocp import OCP, OCPSpec
 
-    spec = importlib.util.spec_from_file_location("dagger", REPO / "scripts" / "dagger.py")
-    dagger = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(dagger)
     M, T, gamma, p = 4, 10, 0.25, np.array([0.6])
     x0 = np.random.default_rng(SEED).uniform(-0.1, 0.1, 4)  # near upright, 0.6 m from the setpoint
     print("seed", SEED, "x0", x0)
@@ -372,7 +368,7 @@ def test_dagger_tail_problem_gives_phi_gammas_tail(setpoint):
     sol, info = phi.solve(x0, None, p)
     assert info.success
     X = phi.ocp.states(np.asarray(sol["x"]).reshape(-1), p)
-    tail = dagger._tail_problem(setpoint, T, gamma)
+    tail = tail_problem(setpoint, T, gamma)
     assert np.all(tail.ocp.lbw[tail.ocp.x_index[1]] == setpoint.x_lb + gamma)  # stage 1 is tightened too
     sol_t, info_t = tail.solve(X[M], None, p)
     assert info_t.success
