@@ -227,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hold-init", type=float, default=0.0, metavar="W",
                    help="with --init: weight of a term keeping the outputs at NET's own on every sample, beside the "
                         "labels' error (the labels move the network only where they disagree strongly)")
+    p.add_argument("--heads", type=int, default=1, metavar="K",
+                   help="state networks: K candidate tails, each from its own hidden layers; the controller costs their "
+                        "soft minimum (a tail that jumps with x_M, such as a swing's direction, needs more than one)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("-o", "--output", default="models", help="output directory")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -594,7 +597,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise NhError(f"--hidden {args.hidden!r}: expected comma-separated integers such as 32,32,32") from None
     spec = TrainSpec(args.kind, args.epochs, hidden, args.batch_size, args.lr, anchor=args.anchor,
                      optimism_weight=args.optimism_weight, init=args.init, closed_loop_weight=args.closed_loop_weight,
-                     hold_init=args.hold_init)
+                     hold_init=args.hold_init, heads=args.heads)
     report = train(args.data, spec, seeds=args.seeds, keep=args.keep, out_dir=args.output, workers=args.workers,
                    progress=_progress(args), command=_fmt_command(args.argv), problem=args.problem, scheduler=args.scheduler, first_seed=args.first_seed)
     if args.json:

@@ -191,7 +191,10 @@ def generated_functions(ocp: OCP, name: str = DEFAULT_NAME, solver: str = option
         fns[f"{name}_nlp_hess_gn"] = _named(ocp.gauss_newton_hessian(), f"{name}_nlp_hess_gn")
     step = ocp.problem.step_function()
     fns[f"{name}_step"] = _named(step, f"{name}_step")
-    # (the plan's network tail is the MLP kernel's y at its x_M, in every controller)
+    # (the plan's network tail is the MLP kernel's y at its x_M, in every controller; of several
+    # heads, the one tail_choice picks)
+    if ocp.heads > 1:
+        fns[f"{name}_tail_choice"] = _named(ocp.tail_choice, f"{name}_tail_choice")
     return fns
 
 
@@ -298,7 +301,7 @@ def network_context(ocp: OCP) -> dict[str, Any]:
     dims = [net.n_in] + [W.shape[0] for W in net.weights]
     work = 2 * max(dims) + sum(d * (1 + net.n_in) for d in dims[1:-1])  # = nhmpc_mlp_work_size
     return {"network": {
-        "n_layers": len(net.weights), "dims": c_int_array(dims), "n_out": net.n_out, "work": work,
+        "n_layers": len(net.weights), "dims": c_int_array(dims), "n_out": net.n_out, "work": work, "heads": net.heads,
         "weights": [c_array(W.T) for W in net.weights],  # column-major: the kernel works by columns
         "biases": [c_array(b) for b in net.biases],
         "in_mean": c_array(net.in_mean), "in_std": c_array(net.in_std), "n_in": net.n_in,

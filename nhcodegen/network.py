@@ -51,6 +51,12 @@ class MLP:
     def kind(self) -> str:
         return self.metadata["kind"]
 
+    @property
+    def heads(self) -> int:
+        """How many candidate tails a state network gives, side by side in its output (the
+        controller's tail cost is their soft minimum; 1: one tail, the paper's network)."""
+        return int(self.metadata.get("heads", 1))
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate in numpy, for a single point (n_in,) or a batch (B, n_in)."""
         z = (np.asarray(x, dtype=float) - self.in_mean) / self.in_std
@@ -133,6 +139,11 @@ def load_network(path: str | Path, *, kind: str | None = None, n_in: int | None 
         if W.ndim != 2 or W.shape[1] != prev or b.shape != (W.shape[0],):
             raise NetworkFileError(f"{where}: layer {j} has inconsistent shapes W{W.shape} b{b.shape}")
         prev = W.shape[0]
+    heads = meta.get("heads", 1)
+    if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1 or (heads > 1 and meta["kind"] != "state"):
+        raise NetworkFileError(f"{where}: metadata 'heads' {heads!r} is not a positive integer (above 1 for state networks only)")
+    if weights[-1].shape[0] % heads:
+        raise NetworkFileError(f"{where}: {weights[-1].shape[0]} outputs do not split into {heads} heads")
     net = MLP(weights, biases, scaling["in_mean"], scaling["in_std"], scaling["out_mean"], scaling["out_std"], meta)
     if scaling["in_mean"].size != net.n_in or scaling["in_std"].size != net.n_in:
         raise NetworkFileError(f"{where}: input scaling has the wrong size")
@@ -163,6 +174,29 @@ def _block_diagonal(blocks: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def side_by_side(nets: list[MLP]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The weights and biases of one MLP that computes all of ``nets`` at once, their outputs
+    concatenated: first layers stacked, the others block-diagonal (same input, same depth)."""
+    weights = [np.vstack([n.weights[0] for n in nets])]
+    biases = [np.concatenate([n.biases[0] for n in nets])]
+    for j in range(1, len(nets[0].weights)):
+        weights.append(_block_diagonal([n.weights[j] for n in nets]))
+        biases.append(np.concatenate([n.biases[j] for n in nets]))
+    return weights, biases
+
+
+def with_heads(nets: list[MLP], metadata: dict[str, Any]) -> MLP:
+    """One state network whose heads are ``nets`` (each one tail, the same standardisation)."""
+    first = nets[0]
+    for n in nets[1:]:
+        if not all(np.array_equal(getattr(n, k), getattr(first, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")):
+            raise NetworkFileError("heads with different standardisations: give every head the first's (train them together)")
+    weights, biases = side_by_side(nets)
+    meta = dict(metadata, heads=len(nets), hidden=[w.shape[0] for w in weights[:-1]])
+    return MLP(weights, biases, first.in_mean, first.in_std, np.tile(first.out_mean, len(nets)),
+               np.tile(first.out_std, len(nets)), meta)
+
+
 def average(nets: list[MLP]) -> MLP:
     """One MLP whose output is the mean of the networks' outputs, exactly: their first layers
     stacked, the hidden layers block-diagonal, the last layer the mean of theirs. They must
@@ -172,6 +206,8 @@ def average(nets: list[MLP]) -> MLP:
     if not nets:
         raise NetworkFileError("average of no networks: name at least one")
     first = nets[0]
+    if any(n.heads > 1 for n in nets):
+        raise NetworkFileError("average of networks with several heads: their heads need not match; average one-head networks")
     for n in nets[1:]:
         same = (n.kind == first.kind and len(n.weights) == len(first.weights) and n.n_in == first.n_in
                 and n.n_out == first.n_out
@@ -179,12 +215,7 @@ def average(nets: list[MLP]) -> MLP:
         if not same:
             raise NetworkFileError(f"network {n.digest()[:8]}: its kind, layers, sizes or scaling differ from network "
                                    f"{first.digest()[:8]}'s; average networks trained on the same data only")
-    last = len(first.weights) - 1
-    weights = [np.vstack([n.weights[0] for n in nets])]
-    biases = [np.concatenate([n.biases[0] for n in nets])]
-    for j in range(1, last + 1):
-        weights.append(_block_diagonal([n.weights[j] for n in nets]))
-        biases.append(np.concatenate([n.biases[j] for n in nets]))
+    weights, biases = side_by_side(nets)
     # every network's layers side by side, then their outputs averaged: one more (linear) layer
     # folded into the last, so a network without hidden layers averages the same way
     mean = np.hstack([np.eye(first.n_out)] * len(nets)) / len(nets)

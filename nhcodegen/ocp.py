@@ -45,6 +45,10 @@ from .variants import NETWORK_KIND, OPTIMISING
 # (a bare max(0, v) kink makes it stall for thousands of iterations).
 SOFT_TAIL_PENALTY = 1e3
 SOFT_TAIL_EPS = 1e-2
+# A network of several heads (candidate tails, say one per swing direction) is costed by the
+# soft minimum -T log sum exp(-c_k / T) of its heads' tail terms c_k: within T of the cheapest
+# head's, and smooth where two heads cost the same, so IPOPT's derivatives stay defined.
+HEADS_TEMPERATURE = 1.0
 
 # IPOPT settings shared by both backends (the C side passes the same strings).
 # max_iter bounds the work of a failed solve: with IPOPT's 3000 a solve that never
@@ -192,6 +196,7 @@ class OCP:
         lbg, ubg = [np.zeros(nx * (M + 1))], [np.zeros(nx * (M + 1))]
 
         self.tail_function: ca.Function | None = None
+        self.tail_choice: ca.Function | None = None
         # the network's terms through its output y = net(x_M): the objective adds cost(y),
         # g adds y itself if the tail is bounded (split_functions)
         self._net_cost: ca.Function | None = None
@@ -207,11 +212,16 @@ class OCP:
         # the functions of the network's value get the NLP's p too when the costs depend on it
         cost_args = [] if not n_p else [p]
         if variant.tail == variants.TAIL_STATES:
-            tail = self.network.casadi_function("tail_net")(net_in)
+            out = self.network.casadi_function("tail_net")(net_in)
+            y = ca.MX.sym("y", nx * spec.tail * self.heads)
+            tail = self._chosen_tail(out, variant.tail_bounds)
             self.tail_function = ca.Function("tail_states", [w, *cost_args], [tail])
-            y = ca.MX.sym("y", nx * spec.tail)
-            f += self._tail_terms(tail, variant.tail_bounds)
-            self._net_cost = ca.Function("net_cost", [y, *cost_args], [self._tail_terms(y, variant.tail_bounds)])
+            # the plan's tail from the network's output (the C runtime's MLP kernel gives y)
+            self.tail_choice = ca.Function("tail_choice", [y, *cost_args], [self._chosen_tail(y, variant.tail_bounds)])
+            f += self._heads_terms(out, variant.tail_bounds)
+            self._net_cost = ca.Function("net_cost", [y, *cost_args], [self._heads_terms(y, variant.tail_bounds)])
+            one = ca.MX.sym("tail", nx * spec.tail)
+            self._tail_cost = ca.Function("tail_cost", [one, *cost_args], [self._tail_terms(one, variant.tail_bounds)])
             self._net_rows = variant.tail_bounds == variants.BOUNDS_HARD
             if self._net_rows:
                 g.append(tail)
@@ -228,6 +238,36 @@ class OCP:
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         self.n_g = self.g.shape[0]
         self.nlp = {"x": w, "p": p, "f": f, "g": self.g}
+
+    @property
+    def heads(self) -> int:
+        return self.network.heads if self.network is not None else 1
+
+    def _head_costs(self, out: ca.MX, bounds: str) -> list[ca.MX]:
+        n = self.nx * self.spec.tail
+        return [self._tail_terms(out[k * n:(k + 1) * n], bounds) for k in range(self.heads)]
+
+    def _heads_terms(self, out: ca.MX, bounds: str) -> ca.MX:
+        """The objective's terms of the network's output: its one tail's, or its heads' soft minimum."""
+        costs = self._head_costs(out, bounds)
+        if len(costs) == 1:
+            return costs[0]
+        c = ca.vertcat(*costs)
+        lowest = ca.mmin(c)
+        return lowest - HEADS_TEMPERATURE * ca.log(ca.sum1(ca.exp(-(c - lowest) / HEADS_TEMPERATURE)))
+
+    def _chosen_tail(self, out: ca.MX, bounds: str) -> ca.MX:
+        """The plan's tail: the head whose terms are lowest (the first of equals)."""
+        costs = self._head_costs(out, bounds)
+        n = self.nx * self.spec.tail
+        if len(costs) == 1:
+            return out
+        chosen, best = out[:n], costs[0]
+        for k in range(1, len(costs)):
+            better = costs[k] < best
+            chosen = ca.if_else(better, out[k * n:(k + 1) * n], chosen)
+            best = ca.if_else(better, costs[k], best)
+        return chosen
 
     def _tail_terms(self, tail: ca.MX, bounds: str) -> ca.MX:
         """The objective's terms of a predicted tail: sum x~'Q x~ on its deviations (the last
@@ -255,7 +295,7 @@ class OCP:
         if self._net_cost is None or self.tail_function is None:
             raise NhError(f"the {self.spec.controller} controller has no tail of predicted states")
         args = [] if not self.problem.n_p else [np.asarray(p, dtype=float)]
-        return float(self._net_cost(np.asarray(tail, dtype=float).reshape(-1), *args))
+        return float(self._tail_cost(np.asarray(tail, dtype=float).reshape(-1), *args))
 
     def _check_network(self) -> None:
         kind = NETWORK_KIND.get(self.spec.controller)
@@ -263,10 +303,12 @@ class OCP:
             return
         if self.network is None:
             raise NhError(f"controller {self.spec.controller!r} needs a {kind} network: pass --model FILE")
-        n_out = {"state": self.nx * self.spec.tail, "cost": 2}[kind]
+        n_out = {"state": self.nx * self.spec.tail * self.heads, "cost": 2}[kind]
         if self.network.kind != kind:
             raise NhError(f"network: is a {self.network.kind!r} network, controller {self.spec.controller!r} needs {kind!r}")
         check_network_parameters(self.network.metadata, self.problem)
+        if self.heads > 1 and self.spec.variant.tail_bounds == variants.BOUNDS_HARD:
+            raise NhError(f"network: has {self.heads} heads, which the hard tail bounds of {self.spec.controller!r} cannot take; use nh-soft")
         n_in = self.nx + self.problem.n_p
         if self.network.n_in != n_in or self.network.n_out != n_out:
             raise NhError(f"network: maps {self.network.n_in} -> {self.network.n_out}, the {self.spec.controller} controller with tail {self.spec.tail} needs {n_in} -> {n_out}")
@@ -336,7 +378,16 @@ class OCP:
         if self._net_rows:
             g, jac_g = ca.vertcat(g_stage, y), ca.vertcat(jac_g, at_xM(J, n_y))
             c += lam_g[n_stage:]
-        h_net = at_xM(ca.mtimes([J.T, sigma * d2cost, J]) + Hc, nx)
+        if self.heads == 1:
+            jhj = ca.mtimes([J.T, sigma * d2cost, J])
+        else:
+            # J' d2cost J as the Hessian of cost(y + J z) at z = 0: nx directions, never the
+            # dense (K n_y)^2 Hessian of the heads' soft minimum
+            z, Jz = ca.MX.sym("z", nx), ca.MX.sym("Jz", n_y, nx)
+            lin = ca.Function("jhj", [z, y, Jz, sigma, *cost_args],
+                              [ca.hessian(sigma * self._net_cost(y + ca.mtimes(Jz, z), *cost_args), z)[0]])
+            jhj = lin(ca.DM.zeros(nx), y, J, sigma, *cost_args)
+        h_net = at_xM(jhj + Hc, nx)
         h_net = ca.vertcat(ca.MX(int(i_xM[0]), n_w), h_net, ca.MX(n_w - int(i_xM[-1]) - 1, n_w))
         hess = hess_stage + ca.triu(h_net)
         hess_gn = within_sparsity(ca.triu(ca.hessian(sigma * f_stage, w)[0] + h_net), hess.sparsity())
@@ -394,6 +445,9 @@ class OCP:
         nlp_hess_l (split_functions' or nlpsol's), so it fills the same places; without the
         constraints' second derivatives, which nlp_hess_l evaluates even when they are multiplied
         by zero (the dynamics' Hessians: most of its cost)."""
+        if self.heads > 1:  # the soft minimum's curvature across heads is not positive semi-definite
+            raise NhError(f"network: has {self.heads} heads, which the Gauss-Newton controllers (rti, sqp) cannot take; "
+                          "build it with --solver ipopt", args_named=("solver",))
         split = self.split_functions()
         if split is not None:
             return split["nlp_hess_gn"]

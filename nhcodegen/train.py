@@ -31,10 +31,15 @@ from .dataset import Dataset, load_dataset
 from .errors import NhError
 from .files import ensure_writable_dir, write_text_atomic
 from .parallel import open_runner, progress_bar
-from .network import MLP
+from .network import MLP, with_heads
 from .problem import Problem, as_problem, check_same_problem
 
 from .variants import RANKED_BY as KIND_CONTROLLER  # the controller whose closed loop ranks each kind
+
+# several heads: the weight of every head's error beside the nearest and the cheapest head's, and
+# the spread of the draw that sets a fine-tune's copies of its network apart
+HEADS_SPREAD = 0.02
+HEADS_INIT_SPREAD = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +70,11 @@ class TrainSpec:
     # then move the network only where they disagree with it strongly enough; elsewhere its
     # closed loop, and the solvers' behaviour along it, stay the init's (docs/robustness.md)
     hold_init: float = 0.0
+    # state networks: candidate tails side by side, each from its own hidden layers, trained so
+    # that each sample's nearest head fits it (heads specialise, e.g. one per swing direction)
+    # and the head of least tail cost, the one the controller's soft minimum picks, fits it too.
+    # A network of one head cannot follow a tail that jumps with x_M; it averages the branches.
+    heads: int = 1
 
     def check(self) -> None:
         if self.kind not in KIND_CONTROLLER:
@@ -87,6 +97,11 @@ class TrainSpec:
                           args_named=("closed_loop_weight",))
         if not (self.hold_init >= 0 and np.isfinite(self.hold_init)):
             raise NhError(f"hold init {self.hold_init}: must be a finite number >= 0", args_named=("hold_init",))
+        if isinstance(self.heads, bool) or not isinstance(self.heads, int) or self.heads < 1:
+            raise NhError(f"heads {self.heads}: must be a positive integer", args_named=("heads",))
+        if self.heads > 1 and (self.kind != "state" or self.anchor or self.optimism_weight or self.hold_init):
+            raise NhError(f"heads {self.heads}: only for state networks, without --anchor, --optimism-weight and --hold-init; "
+                          "train with --heads 1 or drop those", args_named=("heads",))
         if self.hold_init and self.init is None:
             raise NhError("hold init: needs a network to hold to; pass --init NET or drop --hold-init",
                           args_named=("hold_init",))
@@ -227,18 +242,26 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
         out_mean, out_std = _standardiser(labels)
     xs = torch.as_tensor((features - in_mean) / in_std, dtype=torch.float32)
     ys = torch.as_tensor((labels - out_mean) / out_std, dtype=torch.float32)
-    layers: list[Any] = []
-    width = xs.shape[1]
-    for h in spec.hidden:
-        layers += [torch.nn.Linear(width, h), torch.nn.Tanh()]
-        width = h
-    layers.append(torch.nn.Linear(width, ys.shape[1]))
-    model = torch.nn.Sequential(*layers)
+    def trunk() -> Any:
+        layers: list[Any] = []
+        width = xs.shape[1]
+        for h in spec.hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.Tanh()]
+            width = h
+        layers.append(torch.nn.Linear(width, ys.shape[1]))
+        return torch.nn.Sequential(*layers)
+
+    heads = [trunk() for _ in range(spec.heads)]
     if init is not None:
         with torch.no_grad():
-            for linear, W, b in zip((m for m in model if isinstance(m, torch.nn.Linear)), init.weights, init.biases):
-                linear.weight.copy_(torch.as_tensor(W))
-                linear.bias.copy_(torch.as_tensor(b))
+            for k, head in enumerate(heads):
+                for linear, W, b in zip((m for m in head if isinstance(m, torch.nn.Linear)), init.weights, init.biases):
+                    linear.weight.copy_(torch.as_tensor(W))
+                    linear.bias.copy_(torch.as_tensor(b))
+                    if k:  # copies of one network get the same gradients: a small draw sets them apart
+                        linear.weight.add_(HEADS_INIT_SPREAD * torch.randn(linear.weight.shape, generator=gen))
+                        linear.bias.add_(HEADS_INIT_SPREAD * torch.randn(linear.bias.shape, generator=gen))
+    model = heads[0] if spec.heads == 1 else torch.nn.ModuleList(heads)
     weights_t = None if sample_weight is None else torch.as_tensor(sample_weight, dtype=torch.float32)
     # the init's own outputs, standardised as the labels are: what spec.hold_init holds to
     if spec.hold_init and init is None:
@@ -252,8 +275,8 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=spec.epochs, eta_min=spec.lr_final)
     n = xs.shape[0]
     loss_fn = torch.nn.MSELoss()
-    optimism = None
-    if spec.optimism_weight:
+    optimism = cost = None
+    if spec.optimism_weight or spec.heads > 1:
         refs, weights = tail_cost
         stages = weights.shape[0]
         w = torch.as_tensor(weights, dtype=torch.float32)
@@ -264,6 +287,7 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
             d = (y_std * std_t + mean_t).reshape(len(idx), stages, -1) - refs_t[idx]
             return torch.einsum("bsi,sij,bsj->b", d, w, d)
 
+    if spec.optimism_weight:
         all_idx = torch.arange(n)
         cost_true = cost(ys, all_idx)
         # relative to the label's cost, floored at the median so that near-zero tails do not dominate
@@ -271,16 +295,30 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
 
         def optimism(pred, idx):
             return spec.optimism_weight * torch.mean((torch.relu(cost_true[idx] - cost(pred, idx)) / cost_scale[idx]) ** 2)
+
+    def heads_error(x, y, idx):
+        """Each sample's squared error: the nearest head's, plus the cheapest head's (the one the
+        controller takes), plus a little of every head's so that none drifts off the data."""
+        preds = [head(x) for head in heads]
+        se = torch.stack([torch.mean((p - y) ** 2, dim=1) for p in preds], dim=1)
+        with torch.no_grad():
+            chosen = torch.stack([cost(p, idx) for p in preds], dim=1).argmin(dim=1)
+        return se.min(dim=1).values + se.gather(1, chosen[:, None])[:, 0] + HEADS_SPREAD * se.mean(dim=1)
+
     for epoch in range(spec.epochs):
         perm = torch.randperm(n, generator=gen)
         total = torch.zeros(())  # summed as a tensor: no synchronising .item() per step
         for start in range(0, n, spec.batch_size):
             idx = perm[start:start + spec.batch_size]
             opt.zero_grad(set_to_none=True)
-            pred = model(xs[idx])
-            if weights_t is None:
+            if spec.heads > 1:
+                per_sample = heads_error(xs[idx], ys[idx], idx)
+                loss = torch.mean(per_sample if weights_t is None else weights_t[idx] * per_sample)
+            elif weights_t is None:
+                pred = model(xs[idx])
                 loss = loss_fn(pred, ys[idx])
             else:
+                pred = model(xs[idx])
                 loss = torch.mean(weights_t[idx] * torch.mean((pred - ys[idx]) ** 2, dim=1))
             if optimism is not None:
                 loss = loss + optimism(pred, idx)
@@ -292,18 +330,34 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
         sched.step()
         if progress is not None and (epoch % 10 == 9 or epoch == spec.epochs - 1):
             progress(epoch + 1, float(total) / n)
-    linears = [m for m in model if isinstance(m, torch.nn.Linear)]
-    return MLP([m.weight.detach().double().numpy().copy() for m in linears],
-               [m.bias.detach().double().numpy().copy() for m in linears],
-               in_mean, in_std, out_mean, out_std, {"kind": spec.kind, "activation": "tanh"})
+    nets = []
+    for head in heads:
+        linears = [m for m in head if isinstance(m, torch.nn.Linear)]
+        nets.append(MLP([m.weight.detach().double().numpy().copy() for m in linears],
+                        [m.bias.detach().double().numpy().copy() for m in linears],
+                        in_mean, in_std, out_mean, out_std, {"kind": spec.kind, "activation": "tanh"}))
+    return nets[0] if spec.heads == 1 else with_heads(nets, nets[0].metadata)
+
+
+def predict(net: MLP, problem: Problem, data: Dataset, split: str, x: np.ndarray) -> np.ndarray:
+    """The network's tail at each sample of ``split``: of several heads, the one whose tail cost
+    (Q, P, as training picks it) is lowest."""
+    pred = net(x)
+    if net.heads == 1:
+        return pred
+    refs, weights = tail_cost_terms(problem, data, split)
+    out = pred.reshape(len(x), net.heads, weights.shape[0], -1)
+    d = out - refs[:, None, None, :]
+    chosen = np.einsum("bksi,sij,bksj->bk", d, weights, d).argmin(axis=1)
+    return out[np.arange(len(x)), chosen].reshape(len(x), -1)
 
 
 def evaluate(net: MLP, problem: Problem, data: Dataset, kind: str, gamma: float) -> dict[str, Any]:
     xv, yv = features_labels(problem, data, kind, "val")
-    pred = net(xv)
+    pred = predict(net, problem, data, "val", xv)
     metrics: dict[str, Any] = {"r2_val": r2_score(yv, pred), "mse_val": float(np.mean((yv - pred) ** 2))}
     xt, yt = features_labels(problem, data, kind, "train")
-    metrics["r2_train"] = r2_score(yt, net(xt))
+    metrics["r2_train"] = r2_score(yt, predict(net, problem, data, "train", xt))
     n_chains = len(data.split("val")[0])
     offpath = len(yv) - n_chains if kind != "imitation" else 0  # tails() puts the off-path samples last
     if offpath:
@@ -352,6 +406,8 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
     from .simulate import run_closed_loop
 
     ctrl = KIND_CONTROLLER[kind]
+    if net.heads > 1 and variants.get(ctrl).tail_bounds == variants.BOUNDS_HARD:
+        ctrl = variants.DEFAULT  # hard bounds on a soft minimum of heads are not defined
     if not variants.get(ctrl).optimising:
         controller = ImitationController(problem, net)
     else:
@@ -387,7 +443,7 @@ def network_metadata(problem: Problem, spec: TrainSpec, result: dict[str, Any], 
                      keep: int, **extra: Any) -> dict[str, Any]:
     """What a saved network says about itself: its problem (embedded), the data and the exact
     commands that made it, its training settings and metrics (``result`` of :func:`train_one_seed`)."""
-    return {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "problem": problem.name,
+    return {"kind": spec.kind, "activation": "tanh", "hidden": list(spec.hidden), "heads": spec.heads, "problem": problem.name,
             **({"parameters": list(problem.parameters), "p_lb": problem.p_lb.tolist(), "p_ub": problem.p_ub.tolist()}
                if problem.n_p else {}),
             "problem_digest": problem.digest(), "problem_description": problem.describe(),
@@ -408,7 +464,7 @@ def train_one_seed(data: Dataset, problem: Problem, spec: TrainSpec, seed: int, 
     x, y = features_labels(problem, data, spec.kind, "train")
     t0 = time.perf_counter()
     net = fit(x, y, spec, seed, progress,
-              tail_cost_terms(problem, data, "train") if spec.optimism_weight else None,
+              tail_cost_terms(problem, data, "train") if spec.optimism_weight or spec.heads > 1 else None,
               closed_loop_sample_weights(data, spec.kind, "train", spec.closed_loop_weight),
               initial_network(spec, problem, x.shape[1], y.shape[1]))
     anchor_shift = anchor_at_reference(net, problem) if spec.anchor else None
