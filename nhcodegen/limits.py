@@ -22,6 +22,7 @@ LIMITS: dict[str, tuple[int, int, str]] = {
     "workers": (1, 256, "worker processes"),
     "hidden": (1, 4096, "units of a hidden layer"),
     "layers": (1, 32, "hidden layers"),
+    "heads": (1, 16, "heads of a state network"),
     "seeds": (1, 1000, "training seeds"),
     "epochs": (1, 1_000_000, "training epochs"),
     "batch_size": (1, 10_000_000, "mini-batch size"),

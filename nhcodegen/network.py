@@ -141,9 +141,11 @@ def load_network(path: str | Path, *, kind: str | None = None, n_in: int | None 
         prev = W.shape[0]
     heads = meta.get("heads", 1)
     if isinstance(heads, bool) or not isinstance(heads, int) or heads < 1 or (heads > 1 and meta["kind"] != "state"):
-        raise NetworkFileError(f"{where}: metadata 'heads' {heads!r} is not a positive integer (above 1 for state networks only)")
+        raise NetworkFileError(f"{where}: metadata 'heads' {heads!r} is not a positive integer (above 1 for state networks only); "
+                               "retrain it with nhcodegen train --heads K")
     if weights[-1].shape[0] % heads:
-        raise NetworkFileError(f"{where}: {weights[-1].shape[0]} outputs do not split into {heads} heads")
+        raise NetworkFileError(f"{where}: {weights[-1].shape[0]} outputs do not split into {heads} heads; "
+                               "retrain it with nhcodegen train --heads K")
     net = MLP(weights, biases, scaling["in_mean"], scaling["in_std"], scaling["out_mean"], scaling["out_std"], meta)
     if scaling["in_mean"].size != net.n_in or scaling["in_std"].size != net.n_in:
         raise NetworkFileError(f"{where}: input scaling has the wrong size")

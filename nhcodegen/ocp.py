@@ -203,6 +203,8 @@ class OCP:
         self._net_rows = False
         f += ca.bilin(P if variant.terminal_weight == "P" else Q, dxs[M], dxs[M])
         self._stage_nlp = (f, ca.vertcat(*g))
+        # the objective without the network's terms (the M real stages and x_M's)
+        self.stage_objective = ca.Function("stage_objective", [w, p], [f])
         if variant.tail == variants.TAIL_TIGHTENED:
             for k in range(spec.horizon + 1, M + 1):
                 lbw[self.x_index[k]] = problem.x_lb + spec.gamma

@@ -206,6 +206,9 @@ def initial_network(spec: TrainSpec, problem: Problem, n_in: int, n_out: int) ->
     from .network import load_network
 
     net = load_network(spec.init)
+    if net.heads > 1:
+        raise NhError(f"init {spec.init}: has {net.heads} heads; fine-tune a one-head network (--heads K starts K heads from it)",
+                      args_named=("init",))
     if net.kind != spec.kind:
         raise NhError(f"init {spec.init}: is a {net.kind!r} network, training makes a {spec.kind!r} one; "
                       f"pass a {spec.kind} network or --kind {net.kind}", args_named=("init",))
@@ -277,6 +280,8 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
     loss_fn = torch.nn.MSELoss()
     optimism = cost = None
     if spec.optimism_weight or spec.heads > 1:
+        if tail_cost is None:
+            raise NhError("optimism weight and heads: fit needs the tail cost's terms (tail_cost_terms)", args_named=("tail_cost",))
         refs, weights = tail_cost
         stages = weights.shape[0]
         w = torch.as_tensor(weights, dtype=torch.float32)
@@ -417,7 +422,8 @@ def closed_loop_rank(net: MLP, problem: Problem, kind: str, horizon: int, tail: 
     from .parameters import default_schedule
 
     s = run_closed_loop(problem, controller, schedule=default_schedule(problem, problem.steps)).summary()
-    return {k: s[k] for k in ("feasible", "steps_taken", "first_failure_step", "cost", "max_input_violation", "max_state_violation", "final_state_norm")}
+    ranked = {k: s[k] for k in ("feasible", "steps_taken", "first_failure_step", "cost", "max_input_violation", "max_state_violation", "final_state_norm")}
+    return ranked if ctrl == KIND_CONTROLLER[kind] else {**ranked, "controller": ctrl}
 
 
 def rank_key(closed_loop: dict[str, Any]) -> tuple:

@@ -110,10 +110,12 @@ class Replay:
         """A plan's NH objective, its network tail's terms, and its true objective."""
         ocp = self.nh.ocp
         f = float(self.objective(w, p))
-        xs = ocp.states(w, params)
-        net = ocp.tail_objective(xs[self.M + 1:], p)
-        true_tail = self.true_tail(xs[self.M], params)
-        true = np.nan if true_tail is None else f - net + ocp.tail_objective(true_tail, p)
+        stages = float(ocp.stage_objective(w, p))
+        true_tail = self.true_tail(ocp.states(w, params)[self.M], params)
+        # the network's terms are what the objective adds to the stages' (of several heads, their
+        # soft minimum, not the chosen head's terms alone)
+        net = f - stages
+        true = np.nan if true_tail is None else stages + ocp.tail_objective(true_tail, p)
         return {"nh_objective": f, "network_tail": net, "true_objective": float(true)}
 
     def explain(self, net_record: dict, base_record: dict, steps: int, tol: float) -> dict:

@@ -228,6 +228,8 @@ def main(argv: list[str]) -> int:
         ap.error("--sweep and --rank-starts both rank the seeds: give one")
     if args.hold_init and not args.finetune:
         ap.error("--hold-init holds a fine-tune to the network it starts from: add --finetune or drop --hold-init")
+    if args.model is not None and load_network(args.model).heads > 1:
+        ap.error(f"--model {args.model}: has several heads; the rounds retrain one-head networks, so pass a one-head network")
     command = "python scripts/dagger.py " + " ".join(shlex.quote(a) for a in argv)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)

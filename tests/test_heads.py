@@ -130,3 +130,53 @@ def test_c_takes_the_same_head_as_python(model, tmp_path):
     assert proc.returncode == 0 and "PASSED" in proc.stdout, proc.stdout + proc.stderr
     manifest = json.loads((tmp_path / "nh" / "manifest.json").read_text())
     assert manifest["network"]["digest"] == load_network(path).digest()
+
+
+@pytest.mark.parametrize("model", ["pendulum", "pendulum_setpoint"])
+def test_split_derivatives_of_two_heads_are_nlpsols(model):
+    """The split functions' gradient and Hessian (the soft minimum's J' d2cost J from the n_x
+    directions, plus the kernel's curvature) against CasADi's AD of the whole NLP."""
+    problem = load_problem(model if model == "pendulum" else str(REPO / "examples" / "models" / f"{model}.py"))
+    M, T = problem.short_horizon, problem.horizon - problem.short_horizon
+    net = load_network(default_model(problem, "state", M, T))
+    rng = np.random.default_rng(SEED)
+    print(f"seed {SEED}")
+    moved = dataclasses.replace(net, biases=[*net.biases[:-1], net.biases[-1] + 0.3 * rng.normal(size=net.n_out)])
+    heads = with_heads([moved, net], net.metadata)
+    ocp = OCP(problem, OCPSpec("nh-soft", M, T), heads)
+    split, solver = ocp.split_functions(), ocp.nlpsol(expand=False)
+    x_in = ca.MX.sym("x", net.n_in)
+    y = heads.casadi_function("net")(x_in)
+    c = ca.MX.sym("c", y.shape[0])
+    value = ca.Function("value", [x_in], [y, ca.jacobian(y, x_in)])
+    curvature = ca.Function("curvature", [x_in, c], [ca.hessian(ca.dot(c, y), x_in)[0]])
+    for _ in range(3):
+        w = 0.3 * rng.normal(size=ocp.n_w)
+        params = None if not problem.n_p else problem.p_nominal + 0.1 * (problem.p_ub - problem.p_lb) * rng.uniform(-1, 1, problem.n_p)
+        p = ocp.nlp_parameter(w[:problem.nx], params)
+        lam = rng.normal(size=ocp.n_g)
+        x_M = w[ocp.x_index[ocp.M]]
+        net_in = x_M if not problem.n_p else np.concatenate([x_M, params])
+        yv, Jv = value(net_in)
+        extra = [p] if problem.n_p else []
+        Hc = curvature(net_in, split["tail_adjoint"](yv, 0.7, lam, *extra))
+        H = np.asarray(ca.DM(split["nlp_hess_l"](w, p, 0.7, lam, yv, Jv, Hc)).full())
+        H_ref = np.asarray(ca.DM(solver.get_function("nlp_hess_l")(w, p, 0.7, lam)).full())
+        np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-9 * max(1.0, np.abs(H_ref).max()))
+        grad = np.asarray(split["nlp_grad_f"](w, p, yv, Jv)[1]).ravel()
+        np.testing.assert_allclose(grad, np.asarray(solver.get_function("nlp_grad_f")(w, p)[1]).ravel(), rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(ocp.tail_choice(yv, *extra)), np.asarray(ocp.tail_function(w, *extra)))
+
+
+def test_train_heads_writes_a_network_of_heads_and_refuses_to_fine_tune_one(small_dataset, tmp_path):
+    out = json.loads(run_cli("train", "--data", small_dataset, "--heads", 2, "--seeds", 1, "--keep", 1, "--epochs", 5,
+                             "--workers", 1, "-o", tmp_path / "m", "--json", check=True, cwd=tmp_path).stdout)
+    net = load_network(out["best"])
+    assert net.heads == 2 and net.n_out == 2 * 4 * 22
+    assert net.metadata["heads"] == 2 and net.metadata["training"]["heads"] == 2
+    assert net.metadata["closed_loop"]["controller"] == "nh-soft"  # nh's hard bounds cannot take heads
+    assert 0 < net.metadata["metrics"]["r2_val"] <= 1  # of the cheapest head: a one-tail score
+    proc = run_cli("train", "--data", small_dataset, "--init", out["best"], "--epochs", 2, "--seeds", 1, "--keep", 1,
+                   "-o", tmp_path / "ft", cwd=tmp_path)
+    assert proc.returncode != 0 and "fine-tune a one-head network" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "ft").exists()
