@@ -176,6 +176,10 @@ def _block_diagonal(blocks: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _same_scaling(a: MLP, b: MLP) -> bool:
+    return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("in_mean", "in_std", "out_mean", "out_std"))
+
+
 def side_by_side(nets: list[MLP]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The weights and biases of one MLP that computes all of ``nets`` at once, their outputs
     concatenated: first layers stacked, the others block-diagonal (same input, same depth)."""
@@ -191,7 +195,7 @@ def with_heads(nets: list[MLP], metadata: dict[str, Any]) -> MLP:
     """One state network whose heads are ``nets`` (each one tail, the same standardisation)."""
     first = nets[0]
     for n in nets[1:]:
-        if not all(np.array_equal(getattr(n, k), getattr(first, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")):
+        if not _same_scaling(n, first):
             raise NetworkFileError("heads with different standardisations: give every head the first's (train them together)")
     weights, biases = side_by_side(nets)
     meta = dict(metadata, heads=len(nets), hidden=[w.shape[0] for w in weights[:-1]])
@@ -212,8 +216,7 @@ def average(nets: list[MLP]) -> MLP:
         raise NetworkFileError("average of networks with several heads: their heads need not match; average one-head networks")
     for n in nets[1:]:
         same = (n.kind == first.kind and len(n.weights) == len(first.weights) and n.n_in == first.n_in
-                and n.n_out == first.n_out
-                and all(np.array_equal(getattr(n, k), getattr(first, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")))
+                and n.n_out == first.n_out and _same_scaling(n, first))
         if not same:
             raise NetworkFileError(f"network {n.digest()[:8]}: its kind, layers, sizes or scaling differ from network "
                                    f"{first.digest()[:8]}'s; average networks trained on the same data only")

@@ -260,10 +260,10 @@ class OCP:
 
     def _chosen_tail(self, out: ca.MX, bounds: str) -> ca.MX:
         """The plan's tail: the head whose terms are lowest (the first of equals)."""
+        if self.heads == 1:
+            return out
         costs = self._head_costs(out, bounds)
         n = self.nx * self.spec.tail
-        if len(costs) == 1:
-            return out
         chosen, best = out[:n], costs[0]
         for k in range(1, len(costs)):
             better = costs[k] < best
@@ -366,7 +366,6 @@ class OCP:
         sigma, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
         cost = self._net_cost(y, *cost_args)
         dcost = ca.gradient(cost, y)
-        d2cost = ca.hessian(cost, y)[0]
 
         def at_xM(block: ca.MX, rows: int) -> ca.MX:  # block in the x_M columns of a rows x n_w matrix
             out = ca.MX(rows, n_w)
@@ -381,7 +380,7 @@ class OCP:
             g, jac_g = ca.vertcat(g_stage, y), ca.vertcat(jac_g, at_xM(J, n_y))
             c += lam_g[n_stage:]
         if self.heads == 1:
-            jhj = ca.mtimes([J.T, sigma * d2cost, J])
+            jhj = ca.mtimes([J.T, sigma * ca.hessian(cost, y)[0], J])
         else:
             # J' d2cost J as the Hessian of cost(y + J z) at z = 0: nx directions, never the
             # dense (K n_y)^2 Hessian of the heads' soft minimum

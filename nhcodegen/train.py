@@ -319,12 +319,10 @@ def fit(features: np.ndarray, labels: np.ndarray, spec: TrainSpec, seed: int, pr
             if spec.heads > 1:
                 per_sample = heads_error(xs[idx], ys[idx], idx)
                 loss = torch.mean(per_sample if weights_t is None else weights_t[idx] * per_sample)
-            elif weights_t is None:
-                pred = model(xs[idx])
-                loss = loss_fn(pred, ys[idx])
             else:
                 pred = model(xs[idx])
-                loss = torch.mean(weights_t[idx] * torch.mean((pred - ys[idx]) ** 2, dim=1))
+                loss = (loss_fn(pred, ys[idx]) if weights_t is None
+                        else torch.mean(weights_t[idx] * torch.mean((pred - ys[idx]) ** 2, dim=1)))
             if optimism is not None:
                 loss = loss + optimism(pred, idx)
             if held is not None:
