@@ -83,14 +83,24 @@ def test_two_threads_in_c_equal_sequential(nh_build, tmp_path):
 C_OTHER_IPOPT = r"""
 /* A program that links the controller and also solves a problem of its own with IPOPT, under
  * IPOPT's own max_cpu_time: the adapter's replacement of IPOPT's timers must not reach it. */
+#define _XOPEN_SOURCE 700
 #include <stdio.h>
+#include <sys/resource.h>
 #include "IpStdCInterface.h"
 #include "nhmpc.h"
 #define N 200
+/* IPOPT 3.11 reads its clock as getrusage's user time, which some kernels advance only by whole
+ * ticks: a gradient of the limited run burns user time until that clock has moved, so the limit
+ * is exceeded whatever the clock's resolution. */
+static int burn;
+static double user_time(void)
+{ struct rusage r; getrusage(RUSAGE_SELF, &r); return (double)r.ru_utime.tv_sec + 1e-6 * (double)r.ru_utime.tv_usec; }
+static void burn_user_time(void)
+{ volatile double sink = 0; double start = user_time(); while (user_time() < start + 1e-3) { int i; for (i = 0; i < 100000; ++i) sink += 1e-9 * i; } }
 static Bool f(Index n, Number *x, Bool fresh, Number *obj, UserDataPtr data)
 { int i; double s = 0; (void)fresh; (void)data; for (i = 0; i < n; ++i) { double d = x[i] - 1; s += d * d * d * d + 0.01 * x[i] * x[i]; } *obj = s; return TRUE; }
 static Bool grad(Index n, Number *x, Bool fresh, Number *g, UserDataPtr data)
-{ int i; (void)fresh; (void)data; for (i = 0; i < n; ++i) { double d = x[i] - 1; g[i] = 4 * d * d * d + 0.02 * x[i]; } return TRUE; }
+{ int i; (void)fresh; (void)data; if (burn) burn_user_time(); for (i = 0; i < n; ++i) { double d = x[i] - 1; g[i] = 4 * d * d * d + 0.02 * x[i]; } return TRUE; }
 static Bool cons(Index n, Number *x, Bool fresh, Index m, Number *g, UserDataPtr data)
 { (void)n; (void)x; (void)fresh; (void)m; (void)g; (void)data; return TRUE; }
 static Bool jac(Index n, Number *x, Bool fresh, Index m, Index nele, Index *r, Index *c, Number *v, UserDataPtr data)
@@ -126,7 +136,9 @@ int main(void)
     int controller, cut, free_run;
     if (nhmpc_init(&s) != NHMPC_OK) return 2;
     controller = nhmpc_solve(s, x0, u0, &info);
+    burn = 1;
     cut = solve_own(1e-6);      /* IPOPT's own limit: Maximum_CpuTime_Exceeded (-4) */
+    burn = 0;
     free_run = solve_own(1e6);  /* Solve_Succeeded (0) */
     printf("controller %d own-limited %d own-free %d\n", controller, cut, free_run);
     nhmpc_free(s);
