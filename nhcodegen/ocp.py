@@ -74,10 +74,17 @@ X0_SOLVER_MARGIN = 5e-9
 IPOPT_INFINITY = 1e19  # IPOPT's nlp_lower/upper_bound_inf: a bound beyond it is no bound
 
 
+def outside_box(values: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """Per row of ``values``: does any component lie outside [lb, ub] by more than
+    X0_BOUND_TOL * max(1, |bound|)?"""
+    values = np.asarray(values, dtype=float).reshape(-1, np.size(lb))
+    tol_lb = X0_BOUND_TOL * np.maximum(1.0, np.abs(lb))
+    tol_ub = X0_BOUND_TOL * np.maximum(1.0, np.abs(ub))
+    return np.any((values < lb - tol_lb) | (values > ub + tol_ub), axis=1)
+
+
 def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:
-    tol_lb = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_lb))
-    tol_ub = X0_BOUND_TOL * np.maximum(1.0, np.abs(problem.x_ub))
-    return bool(np.any(x < problem.x_lb - tol_lb) or np.any(x > problem.x_ub + tol_ub))
+    return bool(outside_box(x, problem.x_lb, problem.x_ub)[0])
 
 
 def project_x0(problem: Problem, x: np.ndarray) -> np.ndarray:

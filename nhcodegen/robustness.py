@@ -28,6 +28,7 @@ import numpy as np
 from .errors import NhError
 from . import variants
 from .options import BY_NAME as OPTIONS
+from .ocp import outside_box
 from .simulate import BOUND_TOLERANCE, STABILISED_TOL, final_deviation, run_closed_loop
 
 STABLE_TOL = STABILISED_TOL  # stabilised: the final state within this of x_ref (simulate's one definition)
@@ -134,6 +135,7 @@ def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None, ti
     causes = [cause(s) for s in r.statuses]
     ok = np.array([c is None for c in causes])
     after_success = r.state_violation[1:][ok] if ok.any() else np.zeros(0)
+    states_after_success = r.states[1:][ok] if ok.any() else np.zeros((0, problem.nx))
     counts = {c: int(sum(k == c for k in causes)) for c in CAUSES}
     final = final_deviation(problem, r.states, r.final_parameters)
     extra = {} if r.parameters is None else {"p0": r.parameters[0].tolist()}
@@ -142,6 +144,8 @@ def run_start(problem, controller, x0: np.ndarray, steps: int, schedule=None, ti
             "first_failure_cause": causes[int(np.argmin(ok))] if not ok.all() else None,
             "max_input_violation": float(r.input_violation.max(initial=0.0)),
             "max_state_violation_after_success": float(after_success.max(initial=0.0)),
+            "inputs_in_bounds": r.inputs_in_bounds,
+            "states_in_bounds_after_success": not outside_box(states_after_success, problem.x_lb, problem.x_ub).any(),
             "final_state_norm": final, "stabilised": bool(final < STABLE_TOL), "cost": r.cost,
             "max_solve_ms": float(r.solve_time.max(initial=0.0) * 1e3),
             "max_solve_cpu_ms": float(r.solve_cpu_time.max(initial=0.0) * 1e3),
@@ -194,8 +198,8 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "starts_failing_by_cause": {c: sum(r["failures_by_cause"][c] > 0 for r in runs) for c in CAUSES},
         "max_input_violation": max(r["max_input_violation"] for r in runs),
         "max_state_violation_after_success": max(r["max_state_violation_after_success"] for r in runs),
-        "inputs_always_in_bounds": all(r["max_input_violation"] <= BOUND_TOLERANCE for r in runs),
-        "states_in_bounds_after_success": all(r["max_state_violation_after_success"] <= BOUND_TOLERANCE for r in runs),
+        "inputs_always_in_bounds": all(r["inputs_in_bounds"] for r in runs),
+        "states_in_bounds_after_success": all(r["states_in_bounds_after_success"] for r in runs),
         "max_solve_ms": max(r["max_solve_ms"] for r in runs),
         "max_solve_cpu_ms": max(r["max_solve_cpu_ms"] for r in runs),
         "max_failed_solve_ms": max(r["max_failed_solve_ms"] for r in runs),
@@ -276,7 +280,7 @@ def format_table(r: dict[str, Any]) -> str:
                      + ("" if a["same_stabilised_set"] else f" (only C: {a['only_c']}, only Python: {a['only_python']})"))
     lines.append(f"feasible: no failed solve in the run; stabilised: final |x|_inf < {r['stable_tol']:g}; "
                  f"J summed over all steps. Bounds held: inputs in the box always, the plant state after a "
-                 f"successful solve in the state box (tolerance {r['bound_tolerance']:g}). "
+                 f"successful solve in the state box (tolerance {r['bound_tolerance']:g} x max(1, |bound|)). "
                  "Failed solves are counted over all starts; 'it ok' is the most iterations of a successful solve. "
                  "'max ms' is the longest solve on the wall clock, 'cpu ms' the most CPU time the solving thread "
                  "used in one solve (the wall clock also counts the time the machine held the thread)"

@@ -20,12 +20,18 @@ import numpy as np
 
 from .controllers import Controller
 from .errors import NhError
+from .ocp import X0_BOUND_TOL, outside_box
 from .parallel import progress_bar
 from .problem import Problem
 
-# Violations below this are the solver's own tolerance (IPOPT relaxes bounds by
-# bound_relax_factor = 1e-8 relative), not a controller crossing a bound.
-BOUND_TOLERANCE = 1e-6
+# A value is in its box to the tolerance a controller accepts its x0 with: BOUND_TOLERANCE times
+# max(1, |bound|) (ocp.outside_box). IPOPT meets bounds and dynamics to a relative accuracy, and a
+# state that rides a bound keeps that small excess, since each solve starts from x0 projected onto
+# the box (the pendulum's rate, bounded by 10, rode its bound 1.2e-6 outside): the solver's
+# tolerance, not a controller crossing a bound.
+BOUND_TOLERANCE = X0_BOUND_TOL
+# The fields of ClosedLoop.summary: a closed loop cached with another format is run again.
+SUMMARY_FORMAT = 2
 # A closed loop is "stabilised" when its final state lies within this of the reference x_ref
 # in every component (the paper's 5 s swing-up ends within 1e-3 of it).
 STABILISED_TOL = 0.05
@@ -105,6 +111,14 @@ class ClosedLoop:
         p = self.problem
         return np.maximum(0.0, np.maximum(self.states - p.x_ub, p.x_lb - self.states)).max(axis=1, initial=0.0)
 
+    @property
+    def inputs_in_bounds(self) -> bool:
+        return not outside_box(self.inputs, self.problem.u_lb, self.problem.u_ub).any()
+
+    @property
+    def states_in_bounds(self) -> bool:
+        return not outside_box(self.states, self.problem.x_lb, self.problem.x_ub).any()
+
     def summary(self, **extra: Any) -> dict[str, Any]:
         return {
             "controller": self.controller,
@@ -122,7 +136,9 @@ class ClosedLoop:
             "max_state_violation": float(self.state_violation.max(initial=0.0)),
             "max_bound_violation": float(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0))),
             "bound_tolerance": BOUND_TOLERANCE,
-            "bounds_respected": bool(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0)) <= BOUND_TOLERANCE),
+            "inputs_in_bounds": self.inputs_in_bounds,
+            "states_in_bounds": self.states_in_bounds,
+            "bounds_respected": self.inputs_in_bounds and self.states_in_bounds,
             "final_state": self.states[-1].tolist(),
             "final_state_norm": final_deviation(self.problem, self.states, self.final_parameters),
             "stabilised": final_deviation(self.problem, self.states, self.final_parameters) < STABILISED_TOL,

@@ -62,6 +62,17 @@ def test_bound_violations_are_recorded(pendulum):
     assert r.input_violation[0] == pytest.approx(20.0)
 
 
+def test_a_bound_holds_to_the_tolerance_relative_to_its_size():
+    """The tolerance a controller accepts its x0 with: 1e-6 times max(1, |bound|), per component."""
+    from nhcodegen.ocp import outside_box
+
+    lb, ub = np.array([-1.0, -10.0, -0.5]), np.array([0.5, 10.0, np.inf])
+    inside = [[0.5 + 0.9e-6, 10 + 9e-6, 1e300], [-1 - 0.9e-6, -10 - 9e-6, 0.0]]
+    outside = [[0.5 + 1.1e-6, 0.0, 0.0], [0.0, 10 + 1.1e-5, 0.0], [0.0, 0.0, -0.5 - 1.1e-6]]
+    assert not outside_box(inside, lb, ub).any()
+    assert outside_box(outside, lb, ub).all()
+
+
 def test_second_model_runs_through_the_same_code():
     from pathlib import Path
 

@@ -526,6 +526,7 @@ class Study:
 
     def phase_closed(self) -> None:
         from ..ocp import DEFAULT_IPOPT_OPTIONS
+        from ..simulate import SUMMARY_FORMAT
 
         t0 = time.perf_counter()
         jobs, metas, keys = [], [], []
@@ -538,7 +539,8 @@ class Study:
             key = self.cache.key("closed", {"config": {k: v for k, v in cfg.items() if k != "network"},
                                             "network": None if cfg["network"] is None else cfg["network"]["digest"],
                                             "problem": self.problem.digest(), "build": None if build is None else build["input_hash"],
-                                            "order": order, "steps": self.s.steps, "ipopt": DEFAULT_IPOPT_OPTIONS})
+                                            "order": order, "steps": self.s.steps, "ipopt": DEFAULT_IPOPT_OPTIONS,
+                                            "summary": SUMMARY_FORMAT})
             meta = {"id": cid, **cfg, "order": order, "build": None if build is None else build["output"]}
             rec = self.cache.load("closed", key)
             if rec is not None:
@@ -564,13 +566,14 @@ class Study:
     # ---------------------------------------------------------------- sweep
     def phase_sweep(self) -> None:
         from ..ocp import DEFAULT_IPOPT_OPTIONS
+        from ..simulate import SUMMARY_FORMAT
 
         t0 = time.perf_counter()
         records: dict[int, dict] = {}
         jobs, metas = [], []
         for i, n in enumerate(self.s.sweep):
             key = self.cache.key("sweep", {"problem": self.problem.digest(), "horizon": n, "steps": self.s.steps,
-                                           "ipopt": DEFAULT_IPOPT_OPTIONS})
+                                           "ipopt": DEFAULT_IPOPT_OPTIONS, "summary": SUMMARY_FORMAT})
             rec = self.cache.load("sweep", key)
             if rec is not None:
                 records[i] = rec

@@ -69,8 +69,8 @@ def table3(runs: Sequence[dict]) -> list[dict]:
                          "max_input_violation": max(r["summary"]["max_input_violation"] for r in sel),
                          "max_state_violation": max(r["summary"]["max_state_violation"] for r in sel),
                          "bounds_respected": sum(bool(r["summary"]["bounds_respected"]) for r in first),
-                         "input_violating": sum(not r["summary"]["max_input_violation"] <= r["summary"]["bound_tolerance"] for r in first),
-                         "state_violating": sum(not r["summary"]["max_state_violation"] <= r["summary"]["bound_tolerance"] for r in first)})
+                         "input_violating": sum(not r["summary"]["inputs_in_bounds"] for r in first),
+                         "state_violating": sum(not r["summary"]["states_in_bounds"] for r in first)})
     return rows
 
 
