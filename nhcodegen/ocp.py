@@ -40,10 +40,14 @@ from .network import MLP
 from .problem import Problem, check_network_parameters
 from .variants import NETWORK_KIND, OPTIMISING
 # nh-soft: weight of the penalty per unit of violation relative to the box half-width,
-# rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty (exact once rho
-# exceeds the bounds' multipliers) rounded off within eps, so IPOPT sees a C1 objective
-# (a bare max(0, v) kink makes it stall for thousands of iterations).
-SOFT_TAIL_PENALTY = 1e3
+# rho * (sqrt(v^2 + eps^2) - eps) for v = max(0, violation): an L1 penalty rounded off within
+# eps, so IPOPT sees a C1 objective (a bare max(0, v) kink makes it stall for thousands of
+# iterations). The tail is a prediction whose labels keep gamma inside the box, so what the
+# penalty mostly prices is the network's error: at 1e3 a small error near a bound made the
+# network pessimistic about the better plan and the closed loop swung once more; 50 keeps the
+# predicted tails in the box on the nominal swing-up and follows the baseline's median J over
+# random starts (docs/robustness.md, "The soft tail penalty's weight").
+SOFT_TAIL_PENALTY = 50.0
 SOFT_TAIL_EPS = 1e-2
 # A network of several heads (candidate tails, say one per swing direction) is costed by the
 # soft minimum -T log sum exp(-c_k / T) of its heads' tail terms c_k: within T of the cheapest

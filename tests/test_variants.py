@@ -56,7 +56,7 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
     """nh-soft's penalty is part of the generated functions (the split network terms), not only of
     Python's: on a track of |p| <= 1.2 the predicted tails leave the box, so the penalty acts. At
     every C solution of the first 10 steps the Python NLP's objective is the C solve's own. (Where
-    the penalty acts, its curvature 1e3 / 1e-2, the two IPOPT runs, nhcodegen's KKT solver against
+    the penalty acts, its curvature SOFT_TAIL_PENALTY / 1e-2, the two IPOPT runs, nhcodegen's KKT solver against
     MUMPS, take different iteration counts and may end in different local solutions from the same
     state: what must be the same is the NLP they solve.)"""
     import casadi as ca
@@ -85,8 +85,8 @@ def test_soft_variant_c_equals_python_where_the_penalty_acts(tmp_path):
             assert info.success
             xs, us = c.predicted()
             f_python = float(objective(ocp.decision_vector(xs, us), ocp.nlp_parameter(x)))
-            # to IPOPT's rounding of its reported solution (a few 1e-9); the penalty is 1e-4 to 2e-2 of
-            # the objective at these steps
+            # to IPOPT's rounding of its reported solution (a few 1e-9), well below the penalty at
+            # the steps where it acts
             tolerance = 1e-7 * max(1.0, abs(info.objective))
             assert abs(f_python - info.objective) <= tolerance, (f_python, info.objective)
             tail = xs[M + 1:]
