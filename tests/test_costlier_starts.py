@@ -35,19 +35,19 @@ def _run(*argv):
 
 
 def test_a_worse_minimum_and_a_network_error_are_named_with_their_numbers(tmp_path):
-    """Starts 81 and 23 of seed 2 on the pendulum (shipped network, nh-soft). At 81 the first solve
+    """Starts 14 and 56 of seed 3 on the pendulum (shipped network, nh-soft). At 14 the first solve
     from x0 ends at an NH objective far above the one it reaches from the baseline's plan, and the
-    baseline's plan priced with the true tail costs what the baseline's own solve does. At 23 the
+    baseline's plan priced with the true tail costs what the baseline's own solve does. At 56 the
     NH objective is lowest at the controller's plan, which is truly the worse one: the network
-    prices the baseline's tail far too high, its own a little too low."""
-    seed = 2
+    prices the baseline's tail too high, its own a little too low."""
+    seed = 3
     print(f"seed {seed}")
-    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, [23, 81], 8, 22)
+    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, [14, 56], 8, 22)
     out = tmp_path / "why.json"
-    proc = _run(records, "--starts", "81,23", "--steps", 3, "--json", out)
+    proc = _run(records, "--starts", "14,56", "--steps", 3, "--json", out)
     assert proc.returncode == 0, proc.stderr
     found = {f["start"]: f for f in json.loads(out.read_text())["starts"]}
-    first, net = found[81], found[23]
+    first, net = found[14], found[56]
     assert first["cause"] == "first solve" and first["step"] == 0
     own, base = first["own_plan"], first["baseline_plan"]
     assert first["nh_from_baseline_plan"] < 0.8 * own["nh_objective"]
