@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="generate the C controller and build libnhmpc.a with CMake", formatter_class=fmt)
     _add_problem(p)
     p.add_argument("--controller", default=DEFAULT, choices=OPTIMISING,
-                   help="controller variant (nh-soft: the tail bounds as an exact penalty, robust from any start; nh: the paper's hard bounds)")
+                   help="controller variant (nh-soft: the tail bounds as a penalty, robust from any start; nh: the paper's hard bounds)")
     p.add_argument("--horizon", type=int, default=None, help="horizon with the real model (default: the problem's M; N for baseline)")
     p.add_argument("--tail", type=int, default=None, help="network tail length (default: N - M for network controllers, 0 otherwise)")
     p.add_argument("--model", default=None, help="network file (default: the shipped network for the pendulum (8, 22))")

@@ -20,7 +20,7 @@ TAIL_TIGHTENED = "tightened"    # real stages with the box tightened by gamma (P
 # bounds on the network's predicted tail states
 BOUNDS_NONE = "none"
 BOUNDS_HARD = "hard"            # constraint rows x_lb <= x~ <= x_ub
-BOUNDS_SOFT = "soft"            # a smoothed exact (L1) penalty on their violation
+BOUNDS_SOFT = "soft"            # a smoothed L1 penalty on their violation (ocp.SOFT_TAIL_PENALTY)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,9 +65,9 @@ VARIANTS: tuple[Variant, ...] = (
 BY_NAME: dict[str, Variant] = {v.name: v for v in VARIANTS}
 
 # The controller `build`, `robustness` and the main job use without --controller: the neural
-# horizon with its tail bounds as an exact penalty, so a wrong prediction cannot make a solve
-# infeasible (docs/robustness.md: from random starts it stabilises 87-91 % where nh, the paper's
-# hard bounds, stabilises 73-74 %; the same nominal swing-up and solve).
+# horizon with its tail bounds as a penalty, so a wrong prediction cannot make a solve
+# infeasible (docs/robustness.md: from random starts it stabilises 93-99 % where nh, the paper's
+# hard bounds, stabilised 73-74 %; the same nominal swing-up and solve).
 DEFAULT = "nh-soft"
 
 CONTROLLERS = tuple(v.name for v in VARIANTS if v.user)                   # simulate

@@ -94,7 +94,7 @@ def small_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def nh_build(tmp_path_factory):
-    """The default (8, 22) neural horizon controller (nh-soft: its tail bounds as an exact penalty),
+    """The default (8, 22) neural horizon controller (nh-soft: its tail bounds as a penalty),
     built with the shipped network (read-only: copy it to change it)."""
     args = ("--horizon", 8, "--tail", 22)
     return shared(tmp_path_factory, "nh_build", _build(*args), *args)
