@@ -80,11 +80,11 @@ IPOPT_INFINITY = 1e19  # IPOPT's nlp_lower/upper_bound_inf: a bound beyond it is
 
 def outside_box(values: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
     """Per row of ``values``: does any component lie outside [lb, ub] by more than
-    X0_BOUND_TOL * max(1, |bound|)?"""
+    X0_BOUND_TOL * max(1, |bound|), or is it NaN?"""
     values = np.asarray(values, dtype=float).reshape(-1, np.size(lb))
     tol_lb = X0_BOUND_TOL * np.maximum(1.0, np.abs(lb))
     tol_ub = X0_BOUND_TOL * np.maximum(1.0, np.abs(ub))
-    return np.any((values < lb - tol_lb) | (values > ub + tol_ub), axis=1)
+    return np.any((values < lb - tol_lb) | (values > ub + tol_ub) | np.isnan(values), axis=1)
 
 
 def x0_outside_box(problem: Problem, x: np.ndarray) -> bool:

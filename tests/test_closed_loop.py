@@ -60,6 +60,7 @@ def test_plant_is_integrated_not_taken_from_solver(pendulum):
 def test_bound_violations_are_recorded(pendulum):
     r = run_closed_loop(pendulum, Scripted([100.0]), steps=1)
     assert r.input_violation[0] == pytest.approx(20.0)
+    assert not r.inputs_in_bounds and not r.summary()["bounds_respected"]
 
 
 def test_a_bound_holds_to_the_tolerance_relative_to_its_size():
@@ -71,6 +72,7 @@ def test_a_bound_holds_to_the_tolerance_relative_to_its_size():
     outside = [[0.5 + 1.1e-6, 0.0, 0.0], [0.0, 10 + 1.1e-5, 0.0], [0.0, 0.0, -0.5 - 1.1e-6]]
     assert not outside_box(inside, lb, ub).any()
     assert outside_box(outside, lb, ub).all()
+    assert outside_box([[np.nan, 0.0, 0.0]], lb, ub).all()  # a NaN state is not in any box
 
 
 def test_second_model_runs_through_the_same_code():

@@ -152,9 +152,10 @@ def test_table3_cells_recomputed_from_json(quick):
             assert row["ours feasibility"] == f"infeasible {len(first) - feasible}/{len(first)} (steps {', '.join(map(str, steps))})"
         stab = sum(r["summary"]["feasible"] and r["summary"]["final_state_norm"] < STABILISED_TOL for r in first)
         assert row["stabilised"] == f"{stab}/{len(first)}"
-        for col, key in (("max input viol. (nets)", "max_input_violation"), ("max state viol. (nets)", "max_state_violation")):
+        for col, key, held in (("max input viol. (nets)", "max_input_violation", "inputs_in_bounds"),
+                               ("max state viol. (nets)", "max_state_violation", "states_in_bounds")):
             worst = max(r["summary"][key] for r in sel)
-            violating = sum(r["summary"][key] > r["summary"]["bound_tolerance"] for r in first)
+            violating = sum(not r["summary"][held] for r in first)
             got = numbers(row[col])
             assert close(got[0], worst) and row[col].endswith(f"({violating}/{len(first)})"), (row[col], worst)
         paper = rep["paper"]["table3"][ctrl]

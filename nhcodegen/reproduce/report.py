@@ -28,7 +28,7 @@ def build_report(study: Study, started: float, phases: Sequence[str], runner_des
                     "state_names": list(study.problem.state_names)},
         "criteria": {"stabilised": f"feasible and ‖x_T‖∞ < {STABILISED_TOL}",
                      "upright": f"feasible and |theta_T|, |omega_T| < {UPRIGHT_TOL}",
-                     "bound_violation": "above the summary's bound_tolerance"},
+                     "bound_violation": "above the summary's bound_tolerance times max(1, |bound|)"},
         "paper": PAPER, "phase_info": study.phase_info, "cache": study.cache.stats,
         "dataset": study.data, "training": study.training, "builds": study.builds,
         "closed_loops": flat_runs(study.closed),
