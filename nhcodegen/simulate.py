@@ -120,6 +120,7 @@ class ClosedLoop:
         return not outside_box(self.states, self.problem.x_lb, self.problem.x_ub).any()
 
     def summary(self, **extra: Any) -> dict[str, Any]:
+        inputs_in, states_in = self.inputs_in_bounds, self.states_in_bounds
         return {
             "controller": self.controller,
             "backend": self.backend,
@@ -136,9 +137,9 @@ class ClosedLoop:
             "max_state_violation": float(self.state_violation.max(initial=0.0)),
             "max_bound_violation": float(max(self.input_violation.max(initial=0.0), self.state_violation.max(initial=0.0))),
             "bound_tolerance": BOUND_TOLERANCE,
-            "inputs_in_bounds": self.inputs_in_bounds,
-            "states_in_bounds": self.states_in_bounds,
-            "bounds_respected": self.inputs_in_bounds and self.states_in_bounds,
+            "inputs_in_bounds": inputs_in,
+            "states_in_bounds": states_in,
+            "bounds_respected": inputs_in and states_in,
             "final_state": self.states[-1].tolist(),
             "final_state_norm": final_deviation(self.problem, self.states, self.final_parameters),
             "stabilised": final_deviation(self.problem, self.states, self.final_parameters) < STABILISED_TOL,
