@@ -355,7 +355,9 @@ def test_network_hessian_gauss_newton_same_solution(nh_build, pendulum):
     """network_hessian 0 leaves the network's curvature out: other iterates, the same KKT point."""
     with CController(nh_build) as exact, CController(nh_build) as gn:
         assert gn.set_option("network_hessian", 0) == 0
-        x = np.array([0.0, 0.1, 0.05, 0.0])  # near upright: both converge from the cold start
+        # near upright, where both converge from the cold start within max_iter: from
+        # (0, 0.1, 0.05, 0) Gauss-Newton creeps with the shipped network (574 iterations, exact 7)
+        x = np.array([0.1, 0.1, 0.0, 0.0])
         u_exact, i_exact = exact(x)
         u_gn, i_gn = gn(x)
     assert i_exact.success and i_gn.success

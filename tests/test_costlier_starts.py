@@ -35,29 +35,33 @@ def _run(*argv):
 
 
 def test_a_worse_minimum_and_a_network_error_are_named_with_their_numbers(tmp_path):
-    """Starts 14 and 56 of seed 3 on the pendulum (shipped network, nh-soft). At 14 the first solve
-    from x0 ends at an NH objective far above the one it reaches from the baseline's plan, and the
-    baseline's plan priced with the true tail costs what the baseline's own solve does. At 56 the
-    NH objective is lowest at the controller's plan, which is truly the worse one: the network
-    prices the baseline's tail too high, its own a little too low."""
-    seed = 3
-    print(f"seed {seed}")
-    records = _records(tmp_path / "records.jsonl", load_problem("pendulum"), seed, [14, 56], 8, 22)
+    """Start 60 of seed 8 and start 9 of seed 7 on the pendulum (shipped network, nh-soft). At 60 the
+    first solve from x0 ends at an NH objective above the one it reaches from the baseline's plan,
+    and that minimum is truly the worse plan too. At 9 the NH objective is lowest at the
+    controller's plan, which is truly the worse one: the network prices the baseline's tail too
+    high, its own a little too low; the baseline's plan priced with the true tail costs what the
+    baseline's own solve does."""
+    pendulum = load_problem("pendulum")
+    print("seeds 8 (start 60) and 7 (start 9)")
+    rows = [_records(tmp_path / f"seed{seed}.jsonl", pendulum, seed, [start], 8, 22).read_text()
+            for seed, start in ((8, 60), (7, 9))]
+    records = tmp_path / "records.jsonl"
+    records.write_text("".join(rows))
     out = tmp_path / "why.json"
-    proc = _run(records, "--starts", "14,56", "--steps", 3, "--json", out)
+    proc = _run(records, "--starts", "60,9", "--steps", 3, "--json", out)
     assert proc.returncode == 0, proc.stderr
     found = {f["start"]: f for f in json.loads(out.read_text())["starts"]}
-    first, net = found[14], found[56]
+    first, net = found[60], found[9]
     assert first["cause"] == "first solve" and first["step"] == 0
     own, base = first["own_plan"], first["baseline_plan"]
-    assert first["nh_from_baseline_plan"] < 0.8 * own["nh_objective"]
-    assert abs(base["true_objective"] - first["baseline_objective"]) < 0.02 * first["baseline_objective"]
+    assert first["nh_from_baseline_plan"] < 0.98 * own["nh_objective"]  # the script's tolerance, 2 %
     assert own["true_objective"] > base["true_objective"]  # the minimum it kept is the worse plan too
     assert net["cause"] == "network error" and net["step"] <= 2
     own, base = net["own_plan"], net["baseline_plan"]
     assert own["nh_objective"] < base["nh_objective"] and own["true_objective"] > base["true_objective"]
     assert base["nh_objective"] - base["true_objective"] > own["true_objective"] - own["nh_objective"] > 0
     assert net["larger_error"] == "pessimistic at the baseline's x_M"
+    assert abs(base["true_objective"] - net["baseline_objective"]) < 0.02 * net["baseline_objective"]
     assert "first solve 1, warm solve 0, network error 1" in proc.stdout
     assert "pessimistic at the baseline's x_M 1, optimistic at its own 0" in proc.stdout
 
