@@ -228,9 +228,13 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
                   "objective is kept, a fresh one only where lower than the warm one by more than reseed_rise; 0: never "
                   "re-seed (the default without a network). Each runs to its own max_iter and max_cpu_time; "
                   "max_wall_time holds for the whole solve", integer=True, default=2, default_without_network=0),
+    # measured (docs/robustness.md, "The optimism penalty at the soft penalty's weight 50"): at 1e-2 the
+    # pendulum's nominal swing-up re-seeded at steps 1-49 (its objective, 0.2, rising 0.011 a step) to
+    # no lower plan, 956 IPOPT iterations against 682; 0.03 re-seeds it at no step and stabilises the
+    # same random starts on ten seeds of 100; 0.1 stabilises 1-2 fewer on each of five
     RuntimeOption("reseed_rise", 0.0, POSITIVE_MAX, APPLY_RESEED_RISE, "the rise of the objective over the previous "
                   "solve's, if that succeeded (in the objective's units), above which a warm solve re-seeds; a fresh "
-                  "plan replaces the warm one only where lower by more than this", default=1e-2),
+                  "plan replaces the warm one only where lower by more than this", default=0.03),
     # measured (docs/robustness.md, "The cost of a failed solve"): a re-seeded solve is up to 1 +
     # reseed_starts runs of max_iter; a solve of three runs, 256 iterations, took 54 ms on this
     # machine with nothing else running (the pendulum nh-soft), past the 50 ms a failed solve may

@@ -473,7 +473,7 @@ def test_reseed_keeps_a_lower_minimum_where_the_objective_rose_as_python_does(nh
     plant, steps = pendulum.plant(), 40
     with CController(nh_build) as c:
         defaults = c.manifest["ocp"]["runtime_defaults"]
-        assert defaults["reseed_starts"] == 2 and defaults["reseed_rise"] == 1e-2
+        assert defaults["reseed_starts"] == 2 and defaults["reseed_rise"] == 0.03
         rise = defaults["reseed_rise"]
         for name, bad in (("reseed_starts", 5), ("reseed_starts", 1.5), ("reseed_rise", -1e-3)):
             assert c.set_option(name, bad) == INVALID_OPTION, (name, bad)
