@@ -238,11 +238,12 @@ RUNTIME_OPTIONS: tuple[RuntimeOption, ...] = (
     # measured (docs/robustness.md, "The cost of a failed solve"): a re-seeded solve is up to 1 +
     # reseed_starts runs of max_iter; a solve of three runs, 256 iterations, took 54 ms on this
     # machine with nothing else running (the pendulum nh-soft), past the 50 ms a failed solve may
-    # cost. Twice max_iter changed no kept plan when replayed on the logged runs of 10 000 solves
+    # cost, and one of 200 took 33-52 ms. 150 stabilises the same pendulum starts as 200 on ten
+    # seeds of 100, with the same median J ("The bound of 150")
     RuntimeOption("solve_max_iter", 1, 1e8, APPLY_SOLVE_MAX_ITER, "IPOPT iterations of one solve, summed over "
                   "its runs (the starting points of a solve with no plan, a warm run and its re-seed): a run starts "
                   "only while some are left and stops at max_iter or at those left, whichever is fewer",
-                  integer=True, default=200),
+                  integer=True, default=150),
 )
 
 BY_NAME: dict[str, RuntimeOption] = {o.name: o for o in RUNTIME_OPTIONS}

@@ -576,7 +576,7 @@ def test_solve_max_iter_bounds_the_runs_of_a_solve_as_python_does(nh_build, pend
     print(f"seed {COLD_SEED}")
     ocp = OCP(pendulum, OCPSpec("nh-soft", 8, 22), controller_network(pendulum, "nh-soft", 8, 22, None))
     with CController(nh_build) as c:
-        assert c.manifest["ocp"]["runtime_defaults"]["solve_max_iter"] == 200
+        assert c.manifest["ocp"]["runtime_defaults"]["solve_max_iter"] == 150
         assert_solve_max_iter_cuts_the_runs_as_python_does(
             c, lambda **o: PythonMPC(ocp, warm_start="primal-dual", **o), initial_states(pendulum, 100, COLD_SEED)[5])
 
@@ -585,8 +585,8 @@ def test_solve_max_iter_bounds_the_runs_of_a_solve_as_python_does(nh_build, pend
 def test_solve_max_iter_holds_over_warm_runs_and_re_seeds_and_leaves_no_cap_behind(build, pendulum, request):
     """A loop that re-seeds (seed 0, start 0), with solve_max_iter below max_iter: every solve,
     warm run and re-seed (and, for nh, its lazy tail rows' two solves) together, within the bound,
-    where without it solves run past it; then the bound back at 200 and a reset give the loop of a
-    new handle, bit for bit (no run's cap is left in IPOPT)."""
+    where without it solves run past it; then the bound back at its default and a reset give the
+    loop of a new handle, bit for bit (no run's cap is left in IPOPT)."""
     from nhcodegen.robustness import initial_states
     from nhcodegen.simulate import run_closed_loop
 
@@ -604,7 +604,7 @@ def test_solve_max_iter_holds_over_warm_runs_and_re_seeds_and_leaves_no_cap_behi
         assert c.set_option("solve_max_iter", bound) == 0
         bounded = loop(c)
         assert bounded.iterations.max() <= bound and (bounded.iterations == bound).any()
-        assert c.set_option("solve_max_iter", 200) == 0
+        assert c.set_option("solve_max_iter", c.manifest["ocp"]["runtime_defaults"]["solve_max_iter"]) == 0
         again = loop(c)
     np.testing.assert_array_equal(again.states, free.states)
     np.testing.assert_array_equal(again.iterations, free.iterations)
